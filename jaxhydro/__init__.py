@@ -1,0 +1,49 @@
+"""jaxhydro: hydraulically actuated robot manipulators and their robust controllers, in JAX.
+
+The physics follows MODEL.md (shared with this repository); equation numbers in
+docstrings refer to it. Importing jaxhydro turns on JAX's float64 mode (stiff
+hydraulics need it); set JAXHYDRO_X64=0 before import to keep float32, or cast
+a plant with `jaxhydro.astype(plant, jnp.float32)`.
+"""
+
+import os as _os
+
+import jax as _jax
+
+if _os.environ.get("JAXHYDRO_X64", "1") != "0":
+    _jax.config.update("jax_enable_x64", True)
+
+from ._version import __version__
+from .actuator import Actuators
+from .arm import Arm, anthropomorphic_arm
+from .nominal import nominal_model
+from .plant import (
+    AbstractPlant,
+    LinearPlant,
+    Plant,
+    default_plant,
+    gravity,
+    inverse_dynamics,
+    load_pressure,
+    mass_matrix,
+    plant_rhs,
+)
+from .utils import astype
+
+__all__ = [
+    "__version__",
+    "AbstractPlant",
+    "Actuators",
+    "Arm",
+    "LinearPlant",
+    "Plant",
+    "anthropomorphic_arm",
+    "astype",
+    "default_plant",
+    "gravity",
+    "inverse_dynamics",
+    "load_pressure",
+    "mass_matrix",
+    "nominal_model",
+    "plant_rhs",
+]

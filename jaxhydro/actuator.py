@@ -1,0 +1,175 @@
+"""Electrohydraulic servo actuators, one per joint: MODEL.md section 2, eqs. (4)-(12).
+
+A servo valve drives a rotary hydraulic motor that drives joint i through a
+gear, q_i = n_g,i thm_i. Every symbol is an (N,) array, one entry per joint,
+so actuators may differ between joints and every entry is a traceable leaf.
+
+Physical form (states thm, thm', P_L)::
+
+    Jm thm'' + Bm thm' + G thm + G Gn thm^3 + n_g T = Dm P_L
+    (Vt / 4 beta_e) P_L' = Kq(P_L, Xv) Xv - Kt P_L - Dm thm'
+    Kq = Cd w sqrt(max(Ps - P_L sgn(Xv), 0) / rho),   Xv = Kv U
+
+Third-order form (4): thm''' = a1 thm + a2 thm' + a3 thm'' + b U + f T + w Tdot + nu.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from . import _checks
+
+
+def _as_float(x):
+    return jnp.asarray(x, dtype=float)
+
+
+# name: (unit, lower bound, lower bound open?, upper bound)
+ACTUATOR_SYMBOLS = {
+    "beta_e": ("Pa", 0.0, True, None),
+    "Vt": ("m^3", 0.0, True, None),
+    "Dm": ("m^3/rad", 0.0, True, None),
+    "Jm": ("kg m^2", 0.0, True, None),
+    "Bm": ("N m s/rad", 0.0, False, None),
+    "Kt": ("m^3/(s Pa)", 0.0, False, None),
+    "G": ("N m/rad", 0.0, False, None),
+    "Gn": ("rad^-2", 0.0, False, None),
+    "n_g": ("(inverse gear ratio)", 0.0, True, 1.0),
+    "Cd": ("", 0.0, True, None),
+    "w": ("m", 0.0, True, None),
+    "rho": ("kg/m^3", 0.0, True, None),
+    "Ps": ("Pa", 0.0, True, None),
+    "Kv": ("m/V", 0.0, True, None),
+}
+
+DEFAULT_ACTUATOR = dict(  # MODEL.md section 2, the same on every joint
+    beta_e=1.0e9, Vt=5.0e-5, Dm=2.5e-6, Jm=2.0e-3, Bm=5.0e-3, Kt=1.0e-12,
+    G=0.05, Gn=0.01, n_g=0.1, Cd=0.61, w=4.0e-3, rho=850.0, Ps=14e6, Kv=5.0e-5,
+)  # fmt: skip
+
+
+class Actuators(eqx.Module):
+    """Valve + rotary motor + gear for each of N joints (every field (N,)).
+
+    beta_e: Pa, effective bulk modulus.       Vt: m^3, total compressed volume.
+    Dm: m^3/rad, motor displacement.          Jm: kg m^2, motor inertia.
+    Bm: N m s/rad, motor viscous damping.     Kt: m^3/(s Pa), total leakage.
+    G: N m/rad, torsional spring.             Gn: rad^-2, cubic stiffening.
+    n_g: inverse gear ratio, in (0, 1].       Cd: discharge coefficient.
+    w: m, valve area gradient.                rho: kg/m^3, oil density.
+    Ps: Pa, supply pressure (return 0).       Kv: m/V, spool displacement per volt.
+    """
+
+    beta_e: Float[Array, " n"] = eqx.field(converter=_as_float)
+    Vt: Float[Array, " n"] = eqx.field(converter=_as_float)
+    Dm: Float[Array, " n"] = eqx.field(converter=_as_float)
+    Jm: Float[Array, " n"] = eqx.field(converter=_as_float)
+    Bm: Float[Array, " n"] = eqx.field(converter=_as_float)
+    Kt: Float[Array, " n"] = eqx.field(converter=_as_float)
+    G: Float[Array, " n"] = eqx.field(converter=_as_float)
+    Gn: Float[Array, " n"] = eqx.field(converter=_as_float)
+    n_g: Float[Array, " n"] = eqx.field(converter=_as_float)
+    Cd: Float[Array, " n"] = eqx.field(converter=_as_float)
+    w: Float[Array, " n"] = eqx.field(converter=_as_float)
+    rho: Float[Array, " n"] = eqx.field(converter=_as_float)
+    Ps: Float[Array, " n"] = eqx.field(converter=_as_float)
+    Kv: Float[Array, " n"] = eqx.field(converter=_as_float)
+
+    def __check_init__(self):
+        shape = self.Jm.shape
+        for name, (unit, lo, lo_open, hi) in ACTUATOR_SYMBOLS.items():
+            value = getattr(self, name)
+            _checks.check_shape(name, value, shape)
+            _checks.check_range(name, value, lo=lo, lo_open=lo_open, hi=hi, unit=unit)
+
+    @classmethod
+    def uniform(cls, n_joints: int, **symbols) -> "Actuators":
+        """N actuators; each symbol a scalar (all joints) or an (N,) array.
+
+        Symbols left out take MODEL.md's defaults.
+        """
+        unknown = set(symbols) - set(ACTUATOR_SYMBOLS)
+        if unknown:
+            raise TypeError(
+                f"unknown actuator symbol(s) {sorted(unknown)}; allowed: {list(ACTUATOR_SYMBOLS)}"
+            )
+        values = {}
+        for name in ACTUATOR_SYMBOLS:
+            v = jnp.asarray(symbols.get(name, DEFAULT_ACTUATOR[name]), dtype=float)
+            if v.ndim > 1 or (v.ndim == 1 and v.shape[0] != n_joints):
+                raise ValueError(
+                    f"{name} must be a scalar or have shape ({n_joints},), got {v.shape}"
+                )
+            values[name] = jnp.broadcast_to(v, (n_joints,))
+        return cls(**values)
+
+    # --- coefficients of the third-order form (4)-(10), MODEL.md 2 -------------
+    @property
+    def hydraulic_stiffness(self):
+        """4 beta_e / Vt, Pa/m^3."""
+        return 4 * self.beta_e / self.Vt
+
+    @property
+    def a(self) -> Float[Array, "n 3"]:
+        """(a1, a2, a3) per joint, the input row of A_i in (6); 1/s^3, 1/s^2, 1/s."""
+        k = self.hydraulic_stiffness
+        a1 = -k * self.Kt * self.G / self.Jm
+        a2 = -(k * self.Kt * self.Bm / self.Jm + self.G / self.Jm + k * self.Dm**2 / self.Jm)
+        a3 = -(k * self.Kt + self.Bm / self.Jm)
+        return jnp.stack([a1, a2, a3], axis=-1)
+
+    @property
+    def f(self) -> Float[Array, " n"]:
+        """Gain of the link torque T in (4), 1/(kg m^2 s)."""
+        return -self.hydraulic_stiffness * self.Kt * self.n_g / self.Jm
+
+    @property
+    def w_tdot(self) -> Float[Array, " n"]:
+        """Gain w of Tdot in (4), 1/(kg m^2)."""
+        return -self.n_g / self.Jm
+
+    def nu(self, thm, thm_d) -> Float[Array, " n"]:
+        """Spring nonlinearity nu of (4), rad/s^3."""
+        k = self.hydraulic_stiffness
+        return -(self.G * self.Gn / self.Jm) * (k * self.Kt * thm**3 + 3 * thm**2 * thm_d)
+
+    def flow_gain(self, p_load, u) -> Float[Array, " n"]:
+        """Kq(P_L, Xv) = Cd w sqrt(max(Ps - P_L sgn(Xv), 0) / rho), m^2/s.
+
+        Guarded: where the pressure drop is <= 0 the flow is zero and the
+        gradient finite (the double-`where` trick; no NaN from sqrt at 0).
+        """
+        drop = self.Ps - p_load * jnp.sign(u)
+        open_ = drop > 0
+        root = jnp.sqrt(jnp.where(open_, drop, 1.0) / self.rho)
+        return self.Cd * self.w * jnp.where(open_, root, 0.0)
+
+    @property
+    def flow_gain_nominal(self) -> Float[Array, " n"]:
+        """Kq0 = Cd w sqrt(Ps / rho) at P_L = 0, m^2/s (MODEL.md 4)."""
+        return self.Cd * self.w * jnp.sqrt(self.Ps / self.rho)
+
+    def input_gain(self, p_load, u) -> Float[Array, " n"]:
+        """b = 4 beta_e Dm Kq Kv / (Vt Jm) of (8), rad/(s^3 V)."""
+        return self.hydraulic_stiffness * self.Dm * self.flow_gain(p_load, u) * self.Kv / self.Jm
+
+    @property
+    def input_gain_nominal(self) -> Float[Array, " n"]:
+        """b0: b at P_L = 0, rad/(s^3 V)."""
+        return self.hydraulic_stiffness * self.Dm * self.flow_gain_nominal * self.Kv / self.Jm
+
+    def shaft_torque(self, thm, thm_d, thm_dd, torque) -> Float[Array, " n"]:
+        """Dm P_L = Jm thm'' + Bm thm' + G thm + G Gn thm^3 + n_g T, N m (motor equation)."""
+        spring = self.G * thm + self.G * self.Gn * thm**3
+        return self.Jm * thm_dd + self.Bm * thm_d + spring + self.n_g * torque
+
+    def load_pressure(self, thm, thm_d, thm_dd, torque) -> Float[Array, " n"]:
+        """P_L recovered from the motor state and the link torque T, Pa."""
+        return self.shaft_torque(thm, thm_d, thm_dd, torque) / self.Dm
+
+    def pressure_rate(self, p_load, thm_d, u) -> Float[Array, " n"]:
+        """P_L' = (4 beta_e / Vt)(Kq Kv U - Kt P_L - Dm thm'), Pa/s."""
+        flow = self.flow_gain(p_load, u) * self.Kv * u
+        return self.hydraulic_stiffness * (flow - self.Kt * p_load - self.Dm * thm_d)

@@ -1,0 +1,294 @@
+"""Rigid serial linkage of revolute joints: MODEL.md section 1, eqs. (1)-(3), (15).
+
+An `Arm` is a pytree of per-joint arrays (leading axis = joint), so the same
+code serves any number of joints, and every mass, length and inertia is a leaf
+that can be traced, vmapped and differentiated. The dynamics come from the
+chain description and autodiff:
+
+* `inverse_dynamics` T = M q'' + D + g (1), by the Newton-Euler recursion;
+* `mass_matrix` M = dT/dq'', `coriolis` D and `gravity_torque` g from it;
+* `torque_rate` Tdot = M q''' + h, h = jvp(T, (q, q', q''), (q', q'', 0)) (15);
+
+and, as the independent reference construction of MODEL.md 1 that the tests
+hold the recursion to: `mass_matrix_from_energy` (kinetic energy of the link
+Jacobians), `coriolis_matrix` (Christoffel symbols) and `potential_energy`.
+
+Frames: link i's frame is joint i's frame rotated by q_i about `joint_axis[i]`.
+Joint i's frame sits at `joint_origin[i]` in link (i-1)'s frame (the world for
+i = 0), rotated by `joint_rotation[i]`.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from . import _checks
+
+GRAVITY = 9.81  # m/s^2, MODEL.md section 1
+
+
+def _as_float(x):
+    return jnp.asarray(x, dtype=float)
+
+
+class Arm(eqx.Module):
+    """A serial chain of N revolute joints with a point payload at the tool.
+
+    Attributes (N joints):
+        joint_origin:   (N, 3) m, joint i's position in link (i-1)'s frame.
+        joint_rotation: (N, 3, 3) fixed rotation of joint i's frame in link (i-1)'s frame.
+        joint_axis:     (N, 3) unit rotation axis in joint i's frame.
+        link_mass:      (N,) kg.
+        link_com:       (N, 3) m, centre of mass in the link frame.
+        link_inertia:   (N, 3, 3) kg m^2, about the centre of mass, link frame.
+        tool:           (3,) m, tool point in the last link's frame.
+        payload:        () kg, point mass xi at the tool point (MODEL.md 1).
+    """
+
+    joint_origin: Float[Array, "n 3"] = eqx.field(converter=_as_float)
+    joint_rotation: Float[Array, "n 3 3"] = eqx.field(converter=_as_float)
+    joint_axis: Float[Array, "n 3"] = eqx.field(converter=_as_float)
+    link_mass: Float[Array, " n"] = eqx.field(converter=_as_float)
+    link_com: Float[Array, "n 3"] = eqx.field(converter=_as_float)
+    link_inertia: Float[Array, "n 3 3"] = eqx.field(converter=_as_float)
+    tool: Float[Array, " 3"] = eqx.field(converter=_as_float)
+    payload: Float[Array, ""] = eqx.field(converter=_as_float)
+
+    def __check_init__(self):
+        n = self.n_joints
+        _checks.check_shape("joint_origin", self.joint_origin, (n, 3))
+        _checks.check_shape("joint_rotation", self.joint_rotation, (n, 3, 3))
+        _checks.check_shape("joint_axis", self.joint_axis, (n, 3))
+        _checks.check_shape("link_com", self.link_com, (n, 3))
+        _checks.check_shape("link_inertia", self.link_inertia, (n, 3, 3))
+        _checks.check_shape("tool", self.tool, (3,))
+        _checks.check_shape("payload", self.payload, ())
+        _checks.check_nonnegative("link_mass", self.link_mass, "kg")
+        _checks.check_nonnegative("payload", self.payload, "kg")
+        _checks.check_finite("joint_origin", self.joint_origin)
+        _checks.check_finite("link_com", self.link_com)
+        _checks.check_finite("tool", self.tool)
+        _checks.check_psd("link_inertia", self.link_inertia)
+        if _checks.is_concrete(self.joint_axis):
+            norms = jnp.linalg.norm(self.joint_axis, axis=-1)
+            _checks.check_range("norm of joint_axis", norms, lo=1 - 1e-9, hi=1 + 1e-9)
+
+    @property
+    def n_joints(self) -> int:
+        return self.link_mass.shape[-1]
+
+
+def _rotation(axis: Float[Array, " 3"], angle) -> Float[Array, "3 3"]:
+    """Rodrigues' formula: rotation by `angle` (rad) about the unit `axis`."""
+    x, y, z = axis
+    k = jnp.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]], dtype=axis.dtype)
+    return jnp.eye(3, dtype=axis.dtype) + jnp.sin(angle) * k + (1 - jnp.cos(angle)) * (k @ k)
+
+
+def forward_kinematics(arm: Arm, q: Float[Array, " n"]):
+    """Link frames in the world.
+
+    Returns (origins (N, 3) m, rotations (N, 3, 3), axes (N, 3)): link i's
+    frame origin and orientation, and joint i's axis in world coordinates.
+    """
+    p = jnp.zeros(3, dtype=q.dtype)
+    r = jnp.eye(3, dtype=q.dtype)
+    origins, rotations, axes = [], [], []
+    for i in range(arm.n_joints):
+        p = p + r @ arm.joint_origin[i]
+        r = r @ arm.joint_rotation[i]
+        axes.append(r @ arm.joint_axis[i])
+        r = r @ _rotation(arm.joint_axis[i], q[i])
+        origins.append(p)
+        rotations.append(r)
+    return jnp.stack(origins), jnp.stack(rotations), jnp.stack(axes)
+
+
+def _points(arm: Arm, q):
+    """World positions of the link centres of mass (N, 3) and the tool point (3,)."""
+    origins, rotations, _ = forward_kinematics(arm, q)
+    coms = origins + jnp.einsum("nij,nj->ni", rotations, arm.link_com)
+    tool = origins[-1] + rotations[-1] @ arm.tool
+    return coms, tool
+
+
+def tool_position(arm: Arm, q: Float[Array, " n"]) -> Float[Array, " 3"]:
+    """World position of the tool point (m)."""
+    return _points(arm, q)[1]
+
+
+def mass_matrix_from_energy(arm: Arm, q: Float[Array, " n"]) -> Float[Array, "n n"]:
+    """M(q, xi) from the kinetic energy, kg m^2: sum of m Jv^T Jv + Jw^T R I R^T Jw.
+
+    The reference construction of MODEL.md 1 (link Jacobians by autodiff); the
+    hot path uses `mass_matrix` (from the Newton-Euler recursion) and the tests
+    check that both agree.
+    """
+    n = arm.n_joints
+    jv_com, jv_tool = jax.jacfwd(lambda q_: _points(arm, q_))(q)  # (N,3,N), (3,N)
+    _, rotations, axes = forward_kinematics(arm, q)
+    lower = jnp.tril(jnp.ones((n, n), dtype=q.dtype))  # link i moves with joints j <= i
+    jw = jnp.einsum("ij,jk->ikj", lower, axes)  # (N links, 3, N joints)
+    inertia_world = jnp.einsum("nij,njk,nlk->nil", rotations, arm.link_inertia, rotations)
+    m = jnp.einsum("n,nki,nkj->ij", arm.link_mass, jv_com, jv_com)
+    m = m + jnp.einsum("nki,nkl,nlj->ij", jw, inertia_world, jw)
+    m = m + arm.payload * jv_tool.T @ jv_tool
+    return 0.5 * (m + m.T)
+
+
+def potential_energy(arm: Arm, q: Float[Array, " n"], gravity) -> Float[Array, ""]:
+    """V(q, xi) in J for the world gravity vector `gravity` (m/s^2)."""
+    coms, tool = _points(arm, q)
+    return -(arm.link_mass @ (coms @ gravity) + arm.payload * (tool @ gravity))
+
+
+def kinetic_energy(arm: Arm, q, qd) -> Float[Array, ""]:
+    """(1/2) q'^T M(q) q' in J, from the kinetic-energy mass matrix."""
+    return 0.5 * qd @ mass_matrix_from_energy(arm, q) @ qd
+
+
+def coriolis_matrix(arm: Arm, q: Float[Array, " n"], qd: Float[Array, " n"]) -> Float[Array, "n n"]:
+    """C(q, q') with D = C q' (2), from the Christoffel symbols of M, kg m^2/s.
+
+    C_ij = sum_k G_ijk q'_k, G_ijk = (dM_ij/dq_k + dM_ik/dq_j - dM_jk/dq_i) / 2,
+    so that Mdot - 2 C is skew-symmetric.
+    """
+    dm = jax.jacfwd(mass_matrix_from_energy, argnums=1)(arm, q)  # dm[i, j, k] = dM_ij / dq_k
+    christoffel = 0.5 * (dm + jnp.swapaxes(dm, 1, 2) - jnp.transpose(dm, (2, 0, 1)))
+    return christoffel @ qd
+
+
+def _cross(a, b):
+    return jnp.stack(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
+def inverse_dynamics(arm: Arm, q, qd, qdd, gravity) -> Float[Array, " n"]:
+    """Joint torques T = M q'' + D + g of (1), N m, by the Newton-Euler recursion.
+
+    Outward: each link's angular velocity and acceleration and the linear
+    acceleration of its joint origin and centre of mass (gravity enters as the
+    base acceleration -g). Inward: forces and moments about each joint origin;
+    the torque is the moment along the joint axis. The payload is a point mass
+    at the tool on the last link. O(N) and free of nested autodiff, so its jvp
+    (h of (15)) stays cheap.
+    """
+    n = arm.n_joints
+    dt = q.dtype
+    origins, rotations, axes = forward_kinematics(arm, q)
+    coms = origins + jnp.einsum("nij,nj->ni", rotations, arm.link_com)
+    tool = origins[-1] + rotations[-1] @ arm.tool
+    omega = alpha = prev = jnp.zeros(3, dtype=dt)
+    acc = -jnp.asarray(gravity, dtype=dt)  # linear acceleration of the previous joint origin
+
+    def point_acc(acc, r):  # acceleration of a point at r from a point with acc, same link
+        return acc + _cross(alpha, r) + _cross(omega, _cross(omega, r))
+
+    forces, moments = [], []
+    for i in range(n):
+        acc = point_acc(acc, origins[i] - prev)  # uses link i-1's omega, alpha
+        alpha = alpha + axes[i] * qdd[i] + _cross(omega, axes[i] * qd[i])
+        omega = omega + axes[i] * qd[i]
+        rc = coms[i] - origins[i]
+        force = arm.link_mass[i] * point_acc(acc, rc)
+        inertia = rotations[i] @ arm.link_inertia[i] @ rotations[i].T
+        moment = inertia @ alpha + _cross(omega, inertia @ omega) + _cross(rc, force)
+        if i == n - 1:  # payload point mass at the tool
+            rt = tool - origins[i]
+            f_tool = arm.payload * point_acc(acc, rt)
+            force = force + f_tool
+            moment = moment + _cross(rt, f_tool)
+        forces.append(force)
+        moments.append(moment)
+        prev = origins[i]
+    torques = [None] * n
+    f_out = n_out = jnp.zeros(3, dtype=dt)  # force and moment of link i+1 on link i
+    for i in reversed(range(n)):
+        if i + 1 < n:
+            n_out = n_out + _cross(origins[i + 1] - origins[i], f_out)
+        n_out = moments[i] + n_out
+        f_out = forces[i] + f_out
+        torques[i] = axes[i] @ n_out
+    return jnp.stack(torques)
+
+
+def mass_matrix(arm: Arm, q: Float[Array, " n"]) -> Float[Array, "n n"]:
+    """M(q, xi) of (1), kg m^2: dT/dq'' of the recursion at q' = 0 without gravity."""
+    zero = jnp.zeros_like(q)
+    no_g = jnp.zeros(3, dtype=q.dtype)
+    m = jax.jacfwd(lambda qdd: inverse_dynamics(arm, q, zero, qdd, no_g))(zero)
+    return 0.5 * (m + m.T)
+
+
+def gravity_torque(arm: Arm, q: Float[Array, " n"], gravity) -> Float[Array, " n"]:
+    """g(q, xi) of (1), N m (the tests check it is dV/dq)."""
+    zero = jnp.zeros_like(q)
+    return inverse_dynamics(arm, q, zero, zero, gravity)
+
+
+def coriolis(arm: Arm, q: Float[Array, " n"], qd: Float[Array, " n"]) -> Float[Array, " n"]:
+    """D(q, q') = C(q, q') q' of (1)-(2), N m."""
+    zero = jnp.zeros_like(q)
+    return inverse_dynamics(arm, q, qd, zero, jnp.zeros(3, dtype=q.dtype))
+
+
+def torque_and_rate_terms(arm: Arm, q, qd, qdd, gravity):
+    """(T, h, M) at (q, q', q''): the torque (1), the rest h of its rate in
+    Tdot = M q''' + h (15), h = jvp(T, (q, q', q''), (q', q'', 0)), and M."""
+    t, h = jax.jvp(
+        lambda q_, qd_, qdd_: inverse_dynamics(arm, q_, qd_, qdd_, gravity),
+        (q, qd, qdd),
+        (qd, qdd, jnp.zeros_like(qdd)),
+    )
+    return t, h, mass_matrix(arm, q)
+
+
+def torque_rate(arm: Arm, q, qd, qdd, qddd, gravity) -> Float[Array, " n"]:
+    """Tdot = M q''' + h of (15), N m/s."""
+    _, h, m = torque_and_rate_terms(arm, q, qd, qdd, gravity)
+    return m @ qddd + h
+
+
+def anthropomorphic_arm(
+    d1=0.5, Izz1=0.6, m2=12.0, l2=0.6, lc2=0.3, m3=8.0, l3=0.5, lc3=0.25, payload=0.0
+) -> Arm:
+    """The default 3-DOF revolute arm of MODEL.md section 1 (lengths m, masses kg).
+
+    Joint 1 is the vertical waist axis, joints 2 and 3 are horizontal; q2 is
+    the elevation of link 2, q3 link 3's angle relative to link 2, both
+    positive up. Links 2 and 3 are slender rods (I = m l^2 / 12 about a
+    perpendicular axis, 0 about their own).
+    """
+    for name, v in dict(d1=d1, l2=l2, lc2=lc2, l3=l3, lc3=lc3).items():
+        _checks.check_nonnegative(name, v, "m")
+    for name, v in dict(m2=m2, m3=m3).items():
+        _checks.check_nonnegative(name, v, "kg")
+    _checks.check_nonnegative("Izz1", Izz1, "kg m^2")
+    f = _as_float
+    zero = jnp.zeros(())
+    i2, i3 = f(m2) * f(l2) ** 2 / 12, f(m3) * f(l3) ** 2 / 12
+    up = jnp.array([0.0, -1.0, 0.0])  # rotation about -y raises +x towards +z
+    return Arm(
+        joint_origin=jnp.stack(
+            [jnp.zeros(3), jnp.stack([zero, zero, f(d1)]), jnp.stack([f(l2), zero, zero])]
+        ),
+        joint_rotation=jnp.broadcast_to(jnp.eye(3), (3, 3, 3)),
+        joint_axis=jnp.stack([jnp.array([0.0, 0.0, 1.0]), up, up]),
+        link_mass=jnp.stack([zero, f(m2), f(m3)]),
+        link_com=jnp.stack(
+            [jnp.zeros(3), jnp.stack([f(lc2), zero, zero]), jnp.stack([f(lc3), zero, zero])]
+        ),
+        link_inertia=jnp.stack(
+            [
+                jnp.diag(jnp.stack([zero, zero, f(Izz1)])),
+                jnp.diag(jnp.stack([zero, i2, i2])),
+                jnp.diag(jnp.stack([zero, i3, i3])),
+            ]
+        ),
+        tool=jnp.stack([f(l3), zero, zero]),
+        payload=payload,
+    )

@@ -1,0 +1,64 @@
+"""The nominal linear model (A_bar, B_bar): MODEL.md section 4, eqs. (22)-(29).
+
+At rest at q_bar with payload xi_bar and P_L = 0 (Kq = Kq0):
+
+    A_bar_r = J_bar^-1 diag(Jm) A_r,   B_bar_r = J_bar^-1 diag(Jm) diag(b0),
+
+J_bar = J_tot(q_bar, xi_bar). T, h and nu are left out of A_bar (the plain
+nominal of MODEL.md 4; the leakage-damping refinement is not used). The
+chained rows of (A_bar, B_bar) are exact integrators, so only the input rows
+(`_r`, one per joint) carry information; `chain` assembles the full matrices.
+
+`decoupled=True` gives the independent-joint model of MODEL.md 6: each joint
+sees only its own reflected inertia Jm + n_g^2 M_ii(q_bar, xi_bar).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from . import _checks, arm as arm_lib
+from .plant import Plant, spd_solve
+
+
+def block_rows(a: Float[Array, "n 3"]) -> Float[Array, "n 3n"]:
+    """Stack per-joint rows (a_i1, a_i2, a_i3) into the (N, 3N) block-diagonal A_r."""
+    n = a.shape[0]
+    return (jnp.eye(n, dtype=a.dtype)[:, :, None] * a[:, None, :]).reshape(n, 3 * n)
+
+
+def chain(a_r: Float[Array, "n 3n"], b_r: Float[Array, "n n"]):
+    """Full (A (3N, 3N), B (3N, N)) from the input rows; chained rows thm' , thm''."""
+    n = b_r.shape[0]
+    shift = jnp.eye(3, k=1, dtype=a_r.dtype)  # rows thm -> thm', thm' -> thm''
+    a = jnp.kron(jnp.eye(n, dtype=a_r.dtype), shift).at[2::3].set(a_r)
+    b = jnp.zeros((3 * n, n), dtype=b_r.dtype).at[2::3].set(b_r)
+    return a, b
+
+
+def input_rows(a, b):
+    """The input rows (A_r, B_r) of full chained matrices (inverse of `chain`)."""
+    return a[2::3], b[2::3]
+
+
+def nominal_input_rows(plant: Plant, q_bar, payload=0.0, decoupled: bool = False):
+    """(A_bar_r (N, 3N), B_bar_r (N, N)) at rest at q_bar (rad), payload (kg)."""
+    _checks.check_shape("q_bar", q_bar, (plant.n_joints,))
+    _checks.check_nonnegative("payload", payload, "kg")
+    act = plant.actuators
+    q_bar = jnp.asarray(q_bar, dtype=act.Jm.dtype)
+    m = arm_lib.mass_matrix(plant.with_payload(payload).arm, q_bar)
+    ng = act.n_g
+    if decoupled:
+        j_bar = jnp.diag(act.Jm + ng**2 * jnp.diag(m))
+    else:
+        j_bar = jnp.diag(act.Jm) + ng[:, None] * m * ng[None, :]
+    a_r = spd_solve(j_bar, act.Jm[:, None] * block_rows(act.a))
+    b_r = spd_solve(j_bar, jnp.diag(act.Jm * act.input_gain_nominal))
+    return a_r, b_r
+
+
+def nominal_model(plant: Plant, q_bar, payload=0.0, decoupled: bool = False):
+    """(A_bar (3N, 3N), B_bar (3N, N)) of MODEL.md 4 at q_bar (rad), payload (kg)."""
+    return chain(*nominal_input_rows(plant, q_bar, payload, decoupled))

@@ -1,0 +1,314 @@
+"""The integrated hydraulic manipulator: MODEL.md section 3, eq. (16).
+
+State X (3N,) joint by joint: [thm_1, thm_1', thm_1'', thm_2, ...] (motor
+rad, rad/s, rad/s^2); q = n_g thm. The motor jerks j = thm''' solve
+
+    J_tot j = diag(Jm) (A_r X + b * U + f * T + nu) - Ng h,
+    J_tot = diag(Jm) + Ng M(q) Ng,
+
+through a Cholesky factor of J_tot. Every nonlinearity, the coupling and the
+payload enter only through the input rows (the matching condition), split as
+j = f_r(X) + B_r(X, U) U (`drift_and_input_matrix`).
+
+A plant is any `AbstractPlant`: the hydraulic arm `Plant`, or a `LinearPlant`
+(Xdot = A X + B U), which the rollout accepts alike.
+"""
+
+from __future__ import annotations
+
+import abc
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from . import _checks, arm as arm_lib
+from .actuator import ACTUATOR_SYMBOLS, Actuators
+from .arm import GRAVITY, Arm, anthropomorphic_arm
+
+
+def _as_float(x):
+    return jnp.asarray(x, dtype=float)
+
+
+def spd_solve(a: Float[Array, "n n"], b: Float[Array, "n ..."]) -> Float[Array, "n ..."]:
+    """Solve a x = b for symmetric positive definite `a` by Cholesky.
+
+    For n <= 6 the factorisation and both triangular solves are unrolled into
+    scalar operations (1.5-2x faster than a library solve under vmap, MODEL.md 3);
+    larger systems use `jax.scipy.linalg.cho_solve`.
+    """
+    n = a.shape[-1]
+    if n > 6:
+        return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(a), b)
+    low = [[None] * n for _ in range(n)]
+    for j in range(n):
+        s = a[j, j] - sum((low[j][k] ** 2 for k in range(j)), 0.0)
+        low[j][j] = jnp.sqrt(s)
+        for i in range(j + 1, n):
+            s = a[i, j] - sum((low[i][k] * low[j][k] for k in range(j)), 0.0)
+            low[i][j] = s / low[j][j]
+    y = []
+    for i in range(n):
+        y.append((b[i] - sum((low[i][k] * y[k] for k in range(i)), 0.0)) / low[i][i])
+    x = [None] * n
+    for i in reversed(range(n)):
+        s = y[i] - sum((low[k][i] * x[k] for k in range(i + 1, n)), 0.0)
+        x[i] = s / low[i][i]
+    return jnp.stack(x)
+
+
+def saturate(u, u_max):
+    """The valve input limit |U| <= U_max (V); U_max = inf switches it off."""
+    return jnp.clip(u, -u_max, u_max)
+
+
+class AbstractPlant(eqx.Module):
+    """What the rollout needs of a plant. State (3N,), input (N,) in V."""
+
+    @property
+    @abc.abstractmethod
+    def n_joints(self) -> int: ...
+
+    @abc.abstractmethod
+    def rhs(self, x: Float[Array, " 3n"], u: Float[Array, " n"]) -> Float[Array, " 3n"]:
+        """Xdot for the commanded input u (the valve limit is applied inside)."""
+
+    @abc.abstractmethod
+    def joint_angles(self, x) -> Float[Array, " n"]:
+        """q (rad) from the state."""
+
+    @abc.abstractmethod
+    def load_pressure(self, x) -> Float[Array, " n"]:
+        """P_L (Pa) from the state."""
+
+    @property
+    @abc.abstractmethod
+    def supply_pressure(self) -> Float[Array, " n"]:
+        """Ps (Pa) per joint; |P_L| beyond it is reported by the rollout."""
+
+    @property
+    @abc.abstractmethod
+    def input_limit(self) -> Float[Array, ""]:
+        """U_max (V); inf when the limit is switched off."""
+
+
+class Plant(AbstractPlant):
+    """The integrated electrohydraulic manipulator (16).
+
+    arm: the linkage and payload. actuators: one per joint.
+    gravity: (3,) m/s^2, world gravity vector. u_max: V, valve input limit
+    (inf switches it off).
+    """
+
+    arm: Arm
+    actuators: Actuators
+    gravity: Float[Array, " 3"] = eqx.field(converter=_as_float)
+    u_max: Float[Array, ""] = eqx.field(converter=_as_float)
+
+    def __check_init__(self):
+        n = self.arm.n_joints
+        if self.actuators.Jm.shape != (n,):
+            raise ValueError(
+                f"actuators must have one entry per joint, shape ({n},), got {self.actuators.Jm.shape}"
+            )
+        _checks.check_shape("gravity", self.gravity, (3,))
+        _checks.check_finite("gravity", self.gravity)
+        if _checks.is_concrete(self.u_max):
+            _checks.check_shape("u_max", self.u_max, ())
+            if not float(self.u_max) > 0:  # inf is allowed: no limit
+                raise ValueError(f"u_max must be in (0, inf] V, got {self.u_max}")
+
+    @property
+    def n_joints(self) -> int:
+        return self.arm.n_joints
+
+    @property
+    def n_g(self):
+        return self.actuators.n_g
+
+    @property
+    def supply_pressure(self):
+        return self.actuators.Ps
+
+    @property
+    def input_limit(self):
+        return self.u_max
+
+    def with_payload(self, payload) -> "Plant":
+        """The same plant carrying `payload` kg at the tool."""
+        return eqx.tree_at(lambda p: p.arm.payload, self, _as_float(payload))
+
+    def split(self, x):
+        """(thm, thm', thm'') each (N,) from the state (3N,)."""
+        _checks.check_shape("x", x, (3 * self.n_joints,))
+        xs = x.reshape(self.n_joints, 3)
+        return xs[:, 0], xs[:, 1], xs[:, 2]
+
+    def joint_angles(self, x):
+        return self.n_g * self.split(x)[0]
+
+    def _input_row_terms(self, x):
+        """(J_tot, drift numerator, P_L) of MODEL.md 3 at state x."""
+        act = self.actuators
+        thm, thm_d, thm_dd = self.split(x)
+        ng = act.n_g
+        torque, h, m = arm_lib.torque_and_rate_terms(
+            self.arm, ng * thm, ng * thm_d, ng * thm_dd, self.gravity
+        )
+        j_tot = jnp.diag(act.Jm) + ng[:, None] * m * ng[None, :]
+        linear = jnp.sum(act.a * jnp.stack([thm, thm_d, thm_dd], axis=-1), axis=-1)
+        drift = act.Jm * (linear + act.f * torque + act.nu(thm, thm_d)) - ng * h
+        p_load = act.load_pressure(thm, thm_d, thm_dd, torque)
+        return j_tot, drift, p_load
+
+    def motor_jerk(self, x, u) -> Float[Array, " n"]:
+        """thm''' (rad/s^3) of (16)."""
+        j_tot, drift, p_load = self._input_row_terms(x)
+        u = saturate(u, self.u_max)
+        return spd_solve(j_tot, drift + self.actuators.Jm * self.actuators.input_gain(p_load, u) * u)
+
+    def rhs(self, x, u):
+        _checks.check_shape("u", u, (self.n_joints,))
+        _, thm_d, thm_dd = self.split(x)
+        jerk = self.motor_jerk(x, u)
+        return jnp.stack([thm_d, thm_dd, jerk], axis=-1).reshape(-1)
+
+    def drift_and_input_matrix(self, x, u):
+        """(f_r (N,), B_r (N, N)): thm''' = f_r(X) + B_r(X, U, xi) sat(U).
+
+        B_r depends on U only through sgn(U) (and on P_L), MODEL.md 3.
+        """
+        j_tot, drift, p_load = self._input_row_terms(x)
+        b = self.actuators.input_gain(p_load, saturate(u, self.u_max))
+        return spd_solve(j_tot, drift), spd_solve(j_tot, jnp.diag(self.actuators.Jm * b))
+
+    def load_pressure(self, x):
+        thm, thm_d, thm_dd = self.split(x)
+        ng = self.n_g
+        torque = arm_lib.inverse_dynamics(
+            self.arm, ng * thm, ng * thm_d, ng * thm_dd, self.gravity
+        )
+        return self.actuators.load_pressure(thm, thm_d, thm_dd, torque)
+
+    # --- the physical form (states thm, thm', P_L), MODEL.md 2 -------------------
+    def physical_rhs(self, y, u):
+        """d/dt of y = [thm_i, thm_i', P_L,i] per joint (3N,), the actuator in its
+        physical form coupled to the arm: a second way to the same motion as (16)."""
+        act, ng = self.actuators, self.n_g
+        ys = y.reshape(self.n_joints, 3)
+        thm, thm_d, p_load = ys[:, 0], ys[:, 1], ys[:, 2]
+        q, qd = ng * thm, ng * thm_d
+        m = arm_lib.mass_matrix(self.arm, q)
+        bias = arm_lib.coriolis(self.arm, q, qd) + arm_lib.gravity_torque(self.arm, q, self.gravity)
+        j_tot = jnp.diag(act.Jm) + ng[:, None] * m * ng[None, :]
+        # Jm thm'' + n_g (M n_g thm'' + bias) = Dm P_L - Bm thm' - G thm - G Gn thm^3
+        rest = act.shaft_torque(thm, thm_d, jnp.zeros_like(thm), jnp.zeros_like(thm))
+        thm_dd = spd_solve(j_tot, act.Dm * p_load - rest - ng * bias)
+        p_dot = act.pressure_rate(p_load, thm_d, saturate(u, self.u_max))
+        return jnp.stack([thm_d, thm_dd, p_dot], axis=-1).reshape(-1)
+
+
+class LinearPlant(AbstractPlant):
+    """Xdot = A X + B sat(U): e.g. the nominal model itself (MODEL.md 4).
+
+    A: (3N, 3N), B: (3N, N), n_g: (N,) for q = n_g thm, u_max: V.
+    It has no hydraulics: its load pressure is 0 and its supply unbounded.
+    """
+
+    A: Float[Array, "m m"] = eqx.field(converter=_as_float)
+    B: Float[Array, "m n"] = eqx.field(converter=_as_float)
+    n_g: Float[Array, " n"] = eqx.field(converter=_as_float)
+    u_max: Float[Array, ""] = eqx.field(converter=_as_float, default=jnp.inf)
+
+    def __check_init__(self):
+        n = self.B.shape[-1]
+        _checks.check_shape("A", self.A, (3 * n, 3 * n))
+        _checks.check_shape("B", self.B, (3 * n, n))
+        _checks.check_shape("n_g", self.n_g, (n,))
+
+    @property
+    def n_joints(self) -> int:
+        return self.B.shape[-1]
+
+    def rhs(self, x, u):
+        return self.A @ x + self.B @ saturate(u, self.u_max)
+
+    def joint_angles(self, x):
+        return self.n_g * x.reshape(self.n_joints, 3)[:, 0]
+
+    def load_pressure(self, x):
+        return jnp.zeros(self.n_joints, dtype=x.dtype)
+
+    @property
+    def supply_pressure(self):
+        return jnp.full(self.n_joints, jnp.inf)
+
+    @property
+    def input_limit(self):
+        return self.u_max
+
+
+ARM_SYMBOLS = ("d1", "Izz1", "m2", "l2", "lc2", "m3", "l3", "lc3")
+
+
+def default_plant(payload=0.0, **overrides) -> Plant:
+    """The default 3-DOF hydraulic arm of MODEL.md 1-2 carrying `payload` kg.
+
+    Any MODEL.md symbol may be overridden by name: arm symbols (d1, Izz1, m2,
+    l2, lc2, m3, l3, lc3), actuator symbols (beta_e, Vt, Dm, Jm, Bm, Kt, G,
+    Gn, n_g, Cd, w, rho, Ps, Kv; a scalar applies to every joint, an (3,)
+    array gives one value per joint), `U_max` (V; inf switches the limit off)
+    and `g` (m/s^2). Example: ``default_plant(payload=10.0, beta_e=0.8e9, m2=14.0)``.
+    """
+    allowed = set(ARM_SYMBOLS) | set(ACTUATOR_SYMBOLS) | {"U_max", "u_max", "g"}
+    unknown = set(overrides) - allowed
+    if unknown:
+        raise TypeError(f"unknown parameter(s) {sorted(unknown)}; allowed: {sorted(allowed)}")
+    _checks.check_nonnegative("payload", payload, "kg")
+    arm_kw = {k: overrides[k] for k in ARM_SYMBOLS if k in overrides}
+    act_kw = {k: overrides[k] for k in ACTUATOR_SYMBOLS if k in overrides}
+    u_max = overrides.get("U_max", overrides.get("u_max", 10.0))
+    g = overrides.get("g", GRAVITY)
+    _checks.check_nonnegative("g", g, "m/s^2")
+    arm = anthropomorphic_arm(payload=payload, **arm_kw)
+    return Plant(
+        arm=arm,
+        actuators=Actuators.uniform(arm.n_joints, **act_kw),
+        gravity=jnp.stack([0.0, 0.0, -_as_float(g)]),
+        u_max=u_max,
+    )
+
+
+# --- plain-array functional API (jit-, vmap- and grad-able as is) --------------
+def mass_matrix(plant: Plant, q) -> Float[Array, "n n"]:
+    """M(q, xi), kg m^2 (MODEL.md 1)."""
+    _checks.check_shape("q", q, (plant.n_joints,))
+    return arm_lib.mass_matrix(plant.arm, q)
+
+
+def gravity(plant: Plant, q) -> Float[Array, " n"]:
+    """g(q, xi), N m (MODEL.md 1)."""
+    _checks.check_shape("q", q, (plant.n_joints,))
+    return arm_lib.gravity_torque(plant.arm, q, plant.gravity)
+
+
+def inverse_dynamics(plant: Plant, q, qd, qdd) -> Float[Array, " n"]:
+    """T = M q'' + D + g, N m (1)."""
+    for name, v in (("q", q), ("qd", qd), ("qdd", qdd)):
+        _checks.check_shape(name, v, (plant.n_joints,))
+    return arm_lib.inverse_dynamics(plant.arm, q, qd, qdd, plant.gravity)
+
+
+def plant_rhs(plant: AbstractPlant, x, u) -> Float[Array, " 3n"]:
+    """Xdot = f(X, U) of (16); the valve limit applies to u (V)."""
+    _checks.check_shape("x", x, (3 * plant.n_joints,))
+    _checks.check_shape("u", u, (plant.n_joints,))
+    return plant.rhs(x, u)
+
+
+def load_pressure(plant: AbstractPlant, x) -> Float[Array, " n"]:
+    """P_L (Pa) recovered from the state (MODEL.md 2)."""
+    _checks.check_shape("x", x, (3 * plant.n_joints,))
+    return plant.load_pressure(x)
