@@ -29,9 +29,30 @@ from .plant import (
     plant_rhs,
 )
 from .utils import astype
+from .reference import CycloidalReference
+from .switching import AbstractSwitching, BoundaryLayer, Tanh, UnitVector
+from .controller import AbstractController, ControlInfo, ControllerState
+from .pismc import PISMC
+from .ijc import IJC
+from .rollout import RK4, SimResult, Status, Summary, simulate
 
 __all__ = [
     "__version__",
+    "AbstractController",
+    "AbstractSwitching",
+    "BoundaryLayer",
+    "ControlInfo",
+    "ControllerState",
+    "CycloidalReference",
+    "IJC",
+    "PISMC",
+    "RK4",
+    "SimResult",
+    "Status",
+    "Summary",
+    "Tanh",
+    "UnitVector",
+    "simulate",
     "AbstractPlant",
     "Actuators",
     "Arm",

@@ -1,0 +1,117 @@
+"""The controller interface and the linear-design pieces PISMC and IJC share.
+
+A controller is a small pytree with
+
+* `law(x, xd, jd, xi) -> (u, info)`: the control (V) from the state x, the
+  desired state xd and motor jerk jd (motor coordinates) and its integral
+  state xi;
+* `integrand(x, xd) -> xi'`: the rate of its integral state (empty if none);
+
+from which the base class derives the sampled-data pair
+
+* `init(t0, x0, reference) -> state`,
+* `step(state, t, x, reference) -> (u, info, state)`,
+
+advancing xi by the trapezoid rule between samples, and the continuous-time
+form the rollout integrates with the plant. A new controller is one subclass.
+"""
+
+from __future__ import annotations
+
+import abc
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from . import _checks
+from .nominal import block_rows
+
+
+class ControlInfo(eqx.Module):
+    """Per-sample diagnostics: sigma (N,) (0 for controllers without a surface)
+    and the switching gain rho = gamma1 ||Z|| + gamma2 ||Xd|| + gamma3 ||Omega||."""
+
+    sigma: Float[Array, " n"]
+    rho: Float[Array, ""]
+
+
+class ControllerState(eqx.Module):
+    """xi: integral state; rate: xi' at the last sample; t: that sample's time (s)."""
+
+    xi: Float[Array, " k"]
+    rate: Float[Array, " k"]
+    t: Float[Array, ""]
+
+
+class AbstractController(eqx.Module):
+    """Base class. `n_g` (N,) expresses the joint-space reference in motor coordinates."""
+
+    n_g: eqx.AbstractVar[Float[Array, " n"]]
+
+    @abc.abstractmethod
+    def law(self, x, xd, jd, xi) -> tuple[Float[Array, " n"], ControlInfo]: ...
+
+    def integrand(self, x, xd) -> Float[Array, " k"]:
+        return jnp.zeros(0, dtype=x.dtype)
+
+    def desired(self, t, reference):
+        """(Xd (3N,), thm_d''' (N,)) at time t."""
+        return reference.motor_state(t, self.n_g)
+
+    def init(self, t0, x0, reference) -> ControllerState:
+        xd, _ = self.desired(t0, reference)
+        rate = self.integrand(x0, xd)
+        return ControllerState(xi=jnp.zeros_like(rate), rate=rate, t=jnp.asarray(t0, x0.dtype))
+
+    def step(self, state: ControllerState, t, x, reference):
+        """One control period: integral by the trapezoid rule, then the law."""
+        xd, jd = self.desired(t, reference)
+        rate = self.integrand(x, xd)
+        xi = state.xi + 0.5 * (t - state.t) * (state.rate + rate)
+        u, info = self.law(x, xd, jd, xi)
+        return u, info, ControllerState(xi=xi, rate=rate, t=jnp.asarray(t, x.dtype))
+
+
+# --- linear design on the input rows (MODEL.md 5-6) ----------------------------
+def validate_poles(poles, n_joints: int) -> np.ndarray | Float[Array, "n 3"]:
+    """Poles (N, 3) per joint: real part < 0, complex ones with their conjugate."""
+    poles_arr = jnp.asarray(poles)
+    if poles_arr.ndim == 1:
+        poles_arr = jnp.broadcast_to(poles_arr, (n_joints, poles_arr.shape[0]))
+    if poles_arr.shape != (n_joints, 3):
+        raise ValueError(f"poles must have shape ({n_joints}, 3) (or (3,) for all joints), got {poles_arr.shape}")
+    if _checks.is_concrete(poles_arr):
+        p = np.asarray(poles_arr, dtype=complex)
+        if not np.all(np.isfinite(p)) or np.any(p.real >= 0):
+            raise ValueError(f"poles must have negative real part (Re p < 0 rad/s), got {p.tolist()}")
+        for i, row in enumerate(p):
+            if not np.allclose(np.sort_complex(row), np.sort_complex(row.conj()), rtol=1e-9, atol=1e-9):
+                raise ValueError(f"poles of joint {i} must come with their complex conjugates, got {row.tolist()}")
+    return poles_arr
+
+
+def characteristic_rows(poles: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
+    """Per joint, minus the coefficients (c0, c1, c2) of prod_k (s - p_k) = s^3 + c2 s^2 + c1 s + c0.
+
+    That is the input row of the companion matrix with eigenvalues `poles`.
+    Differentiable in real poles.
+    """
+    p1, p2, p3 = poles[:, 0], poles[:, 1], poles[:, 2]
+    c2 = -(p1 + p2 + p3)
+    c1 = p1 * p2 + p1 * p3 + p2 * p3
+    c0 = -p1 * p2 * p3
+    rows = -jnp.stack([c0, c1, c2], axis=-1)
+    return jnp.real(rows) if jnp.iscomplexobj(rows) else rows
+
+
+def place_poles(a_r, b_r, poles) -> Float[Array, "n 3n"]:
+    """K = B_r^-1 (A_des_r - A_r): A + B K has exactly the poles (MODEL.md 5)."""
+    a_des = block_rows(characteristic_rows(poles).astype(a_r.dtype))
+    return jnp.linalg.solve(b_r, a_des - a_r)
+
+
+def feedforward(b_inv, a_r, xd, jd) -> Float[Array, " n"]:
+    """Omega = B_r^-1 (thm_d''' - A_r Xd), the exact solution of (29)."""
+    return b_inv @ (jd - a_r @ xd)

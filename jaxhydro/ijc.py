@@ -1,0 +1,42 @@
+"""Independent Joint linear Controller: MODEL.md 6, eqs. (43)-(44).
+
+Each joint is a SISO servo on its own actuator with the constant reflected
+inertia J_i = Jm + n_g^2 M_ii(q_bar, 0); coupling, gravity and Coriolis are
+ignored:  U_i = K_i Z_i + Omega_i, with K_i by pole placement on (a_i, b_i)
+and Omega_i from thm_d''' = a_i . Xd_i + b_i Omega_i.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .controller import AbstractController, ControlInfo, feedforward, place_poles, validate_poles
+from .nominal import nominal_input_rows
+
+DEFAULT_POLES = (-70.0, -87.5, -105.0)  # rad/s, every joint (MODEL.md 6)
+
+
+class IJC(AbstractController):
+    """a_r (N, 3N), b_r (N, N) diagonal: the decoupled nominal rows; k (N, 3N) block-diagonal."""
+
+    n_g: Float[Array, " n"]
+    a_r: Float[Array, "n 3n"]
+    b_r: Float[Array, "n n"]
+    k: Float[Array, "n 3n"]
+
+    @classmethod
+    def design(cls, plant, reference, poles=DEFAULT_POLES, q_bar=None, payload_bar=0.0) -> "IJC":
+        """Design each joint's servo at q_bar (default mid-motion), payload_bar kg."""
+        n = plant.n_joints
+        if reference.n_joints != n:
+            raise ValueError(f"reference has {reference.n_joints} joints, the plant {n}")
+        poles = validate_poles(poles, n)
+        q_bar = reference.midpoint if q_bar is None else jnp.asarray(q_bar, dtype=float)
+        a_r, b_r = nominal_input_rows(plant, q_bar, payload_bar, decoupled=True)
+        return cls(n_g=plant.n_g, a_r=a_r, b_r=b_r, k=place_poles(a_r, b_r, poles))
+
+    def law(self, x, xd, jd, xi):
+        omega = feedforward(jnp.diag(1.0 / jnp.diag(self.b_r)), self.a_r, xd, jd)
+        u = self.k @ (x - xd) + omega
+        return u, ControlInfo(sigma=jnp.zeros_like(omega), rho=jnp.zeros((), dtype=x.dtype))

@@ -1,0 +1,131 @@
+"""Proportional-Integral Sliding Mode Control: MODEL.md 5, eqs. (30)-(37).
+
+    Z = X - Xd,  sigma = C Z - eta,  eta' = C (A_bar + B_bar K) Z,  eta(0) = 0,
+    U = -(C B_bar)^-1 (g1 ||Z|| + g2 ||Xd|| + g3 ||Omega||) s(sigma) + Omega   (37)
+
+with K placing the poles of A_bar + B_bar K, Omega solving (29) exactly and
+s(sigma) a switching function (`jaxhydro.switching`). In the sampled loop eta
+is advanced by the trapezoid rule between samples; in the continuous mode it
+is integrated with the plant.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from . import _checks
+from .controller import AbstractController, ControlInfo, feedforward, place_poles, validate_poles
+from .nominal import chain, nominal_input_rows
+from .switching import AbstractSwitching, make_switching, safe_norm
+
+DEFAULT_POLES = (-80.0, -100.0, -120.0)  # rad/s, every joint (MODEL.md 5)
+DEFAULT_GAMMAS = (1e3, 1e5, 1e5)
+DEFAULT_DELTA = 2e4
+
+
+class PISMC(AbstractController):
+    """A designed PISMC. Build it with `PISMC.design`; every field is a leaf.
+
+    a_bar_r, b_bar_r: nominal input rows (N, 3N), (N, N). c: surface C (N, 3N).
+    k: state feedback K (N, 3N). gammas: (3,) of (37). switching: s(sigma).
+    """
+
+    n_g: Float[Array, " n"]
+    a_bar_r: Float[Array, "n 3n"]
+    b_bar_r: Float[Array, "n n"]
+    c: Float[Array, "n 3n"]
+    k: Float[Array, "n 3n"]
+    gammas: Float[Array, " 3"]
+    switching: AbstractSwitching
+
+    @classmethod
+    def design(
+        cls,
+        plant,
+        reference,
+        poles=DEFAULT_POLES,
+        gammas=DEFAULT_GAMMAS,
+        delta=DEFAULT_DELTA,
+        switching="boundary",
+        q_bar=None,
+        payload_bar=0.0,
+        c3=None,
+    ) -> "PISMC":
+        """Design on the nominal model at q_bar (default: mid-motion), payload_bar kg.
+
+        poles: (N, 3) or (3,) rad/s, Re < 0. gammas: three positive gains.
+        delta: boundary-layer width (units of sigma). switching: 'boundary',
+        'unit', 'tanh' or an `AbstractSwitching`. c3: (N,) surface weights
+        (default sqrt(B_bar_11 / B_bar_ii), MODEL.md 5).
+        """
+        n = plant.n_joints
+        if reference.n_joints != n:
+            raise ValueError(f"reference has {reference.n_joints} joints, the plant {n}")
+        poles = validate_poles(poles, n)
+        gammas = jnp.asarray(gammas, dtype=float)
+        _checks.check_shape("gammas", gammas, (3,))
+        _checks.check_positive("gammas", gammas)
+        _checks.check_positive("delta", delta)
+        q_bar = reference.midpoint if q_bar is None else jnp.asarray(q_bar, dtype=float)
+        a_r, b_r = nominal_input_rows(plant, q_bar, payload_bar)
+        if c3 is None:
+            d = jnp.diag(b_r)
+            c3 = jnp.sqrt(d[0] / d)
+        c3 = jnp.broadcast_to(jnp.asarray(c3, dtype=float), (n,))
+        c = jnp.zeros((n, 3 * n)).at[jnp.arange(n), 3 * jnp.arange(n) + 2].set(c3)
+        cb = c[:, 2::3] @ b_r
+        if _checks.is_concrete(cb):
+            cond = np.linalg.cond(np.asarray(cb))
+            if not np.isfinite(cond) or cond > 1e12:
+                raise ValueError(f"C B_bar must be nonsingular, its condition number is {cond:.3g}")
+        return cls(
+            n_g=plant.n_g,
+            a_bar_r=a_r,
+            b_bar_r=b_r,
+            c=c,
+            k=place_poles(a_r, b_r, poles),
+            gammas=gammas,
+            switching=make_switching(switching, delta),
+        )
+
+    # --- derived matrices (cheap; XLA hoists them out of the loop) -------------
+    @property
+    def nominal(self):
+        """Full (A_bar (3N, 3N), B_bar (3N, N))."""
+        return chain(self.a_bar_r, self.b_bar_r)
+
+    @property
+    def cb(self) -> Float[Array, "n n"]:
+        """C B_bar."""
+        return self.c[:, 2::3] @ self.b_bar_r
+
+    @property
+    def integral_gain(self) -> Float[Array, "n 3n"]:
+        """C (A_bar + B_bar K), the rate of eta per unit Z."""
+        a, b = self.nominal
+        return self.c @ (a + b @ self.k)
+
+    def omega(self, xd, jd):
+        return feedforward(jnp.linalg.inv(self.b_bar_r), self.a_bar_r, xd, jd)
+
+    def integrand(self, x, xd):
+        return self.integral_gain @ (x - xd)
+
+    def sigma(self, x, xd, eta):
+        return self.c @ (x - xd) - eta
+
+    def law(self, x, xd, jd, xi):
+        z = x - xd
+        omega = self.omega(xd, jd)
+        sigma = self.c @ z - xi
+        g1, g2, g3 = self.gammas
+        rho = g1 * safe_norm(z) + g2 * safe_norm(xd) + g3 * safe_norm(omega)
+        u = -jnp.linalg.solve(self.cb, rho * self.switching(sigma)) + omega
+        return u, ControlInfo(sigma=sigma, rho=rho)
+
+    def sigma_rate(self, x, xdot, xd, xd_dot):
+        """sigma' = C (X' - Xd') - C (A_bar + B_bar K) Z, for the hitting condition (34)."""
+        return self.c @ (xdot - xd_dot) - self.integral_gain @ (x - xd)

@@ -1,0 +1,69 @@
+"""Reference motion: the cycloidal point-to-point motion of MODEL.md 7, eqs. (41)-(42).
+
+    q_d(t) = q(0) + Delta / (2 pi) [2 pi t / tau - sin(2 pi t / tau)],  0 <= t < tau,
+    q_d(t) = q(tau) afterwards,  Delta = q(tau) - q(0).
+
+Derivatives up to the third are closed form. The jerk jumps at t = 0 and
+t = tau; at t = tau a sample takes the right-hand limit (0).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from . import _checks
+
+
+def _as_float(x):
+    return jnp.asarray(x, dtype=float)
+
+
+class CycloidalReference(eqx.Module):
+    """q_start, q_goal: (N,) rad; duration tau: s."""
+
+    q_start: Float[Array, " n"] = eqx.field(converter=_as_float)
+    q_goal: Float[Array, " n"] = eqx.field(converter=_as_float)
+    duration: Float[Array, ""] = eqx.field(converter=_as_float)
+
+    def __check_init__(self):
+        if self.q_start.ndim != 1:
+            raise ValueError(f"q_start must be a 1-D array of joint angles, got shape {self.q_start.shape}")
+        _checks.check_shape("q_goal", self.q_goal, self.q_start.shape)
+        _checks.check_finite("q_start", self.q_start)
+        _checks.check_finite("q_goal", self.q_goal)
+        _checks.check_positive("duration", self.duration, "s")
+
+    @property
+    def n_joints(self) -> int:
+        return self.q_start.shape[0]
+
+    @property
+    def breakpoints(self):
+        """Times where the jerk jumps (s): adaptive solvers should step onto them."""
+        return jnp.stack([jnp.zeros_like(self.duration), self.duration])
+
+    @property
+    def midpoint(self) -> Float[Array, " n"]:
+        """(q(0) + q(tau)) / 2, the default nominal configuration q_bar (MODEL.md 4)."""
+        return 0.5 * (self.q_start + self.q_goal)
+
+    def __call__(self, t):
+        """(q, q', q'', q''') at time t (s), each (N,): rad, rad/s, rad/s^2, rad/s^3."""
+        tau = self.duration
+        delta = self.q_goal - self.q_start
+        moving = (t >= 0) & (t < tau)
+        s = 2 * jnp.pi * jnp.clip(t, 0.0, tau) / tau
+        q = self.q_start + delta / (2 * jnp.pi) * (s - jnp.sin(s))
+        q = jnp.where(t >= tau, self.q_goal, q)
+        qd = jnp.where(moving, delta / tau * (1 - jnp.cos(s)), 0.0)
+        qdd = jnp.where(moving, delta * 2 * jnp.pi / tau**2 * jnp.sin(s), 0.0)
+        qddd = jnp.where(moving, delta * (2 * jnp.pi) ** 2 / tau**3 * jnp.cos(s), 0.0)
+        return q, qd, qdd, qddd
+
+    def motor_state(self, t, n_g):
+        """(Xd (3N,), thm_d''' (N,)): the desired state in motor coordinates thm = q / n_g."""
+        q, qd, qdd, qddd = self(t)
+        xd = jnp.stack([q, qd, qdd], axis=-1) / n_g[:, None]
+        return xd.reshape(-1), qddd / n_g
