@@ -26,14 +26,19 @@ class IJC(AbstractController):
     k: Float[Array, "n 3n"]
 
     @classmethod
-    def design(cls, plant, reference, poles=DEFAULT_POLES, q_bar=None, payload_bar=0.0) -> "IJC":
-        """Design each joint's servo at q_bar (default mid-motion), payload_bar kg."""
+    def design(
+        cls, plant, reference, poles=DEFAULT_POLES, q_bar=None, payload_bar=0.0, leakage_damping=False
+    ) -> "IJC":
+        """Design each joint's servo at q_bar (default mid-motion), payload_bar kg
+        (leakage_damping: as in `PISMC.design`)."""
         n = plant.n_joints
         if reference.n_joints != n:
             raise ValueError(f"reference has {reference.n_joints} joints, the plant {n}")
         poles = validate_poles(poles, n)
         q_bar = reference.midpoint if q_bar is None else jnp.asarray(q_bar, dtype=float)
-        a_r, b_r = nominal_input_rows(plant, q_bar, payload_bar, decoupled=True)
+        a_r, b_r = nominal_input_rows(
+            plant, q_bar, payload_bar, decoupled=True, leakage_damping=leakage_damping
+        )
         return cls(n_g=plant.n_g, a_r=a_r, b_r=b_r, k=place_poles(a_r, b_r, poles))
 
     def law(self, x, xd, jd, xi):

@@ -4,8 +4,10 @@ At rest at q_bar with payload xi_bar and P_L = 0 (Kq = Kq0):
 
     A_bar_r = J_bar^-1 diag(Jm) A_r,   B_bar_r = J_bar^-1 diag(Jm) diag(b0),
 
-J_bar = J_tot(q_bar, xi_bar). T, h and nu are left out of A_bar (the plain
-nominal of MODEL.md 4; the leakage-damping refinement is not used). The
+J_bar = J_tot(q_bar, xi_bar). T, h and nu are left out of A_bar: the plain
+nominal of MODEL.md 4, the default. `leakage_damping=True` keeps the term
+f * M(q_bar) Ng thm'' (MODEL.md 4's refinement), which lifts the nominal
+damping from zeta 0.003-0.06 to 0.12-0.5, close to the plant's. The
 chained rows of (A_bar, B_bar) are exact integrators, so only the input rows
 (`_r`, one per joint) carry information; `chain` assembles the full matrices.
 
@@ -42,8 +44,15 @@ def input_rows(a, b):
     return a[2::3], b[2::3]
 
 
-def nominal_input_rows(plant: Plant, q_bar, payload=0.0, decoupled: bool = False):
-    """(A_bar_r (N, 3N), B_bar_r (N, N)) at rest at q_bar (rad), payload (kg)."""
+def nominal_input_rows(
+    plant: Plant, q_bar, payload=0.0, decoupled: bool = False, leakage_damping: bool = False
+):
+    """(A_bar_r (N, 3N), B_bar_r (N, N)) at rest at q_bar (rad), payload (kg).
+
+    leakage_damping=True keeps the part f * M(q_bar) Ng thm'' of f * T in A_bar
+    (the refinement of MODEL.md 4: the leakage damping reflected through the
+    link inertia), which the plain nominal model drops.
+    """
     _checks.check_shape("q_bar", q_bar, (plant.n_joints,))
     _checks.check_nonnegative("payload", payload, "kg")
     act = plant.actuators
@@ -54,11 +63,15 @@ def nominal_input_rows(plant: Plant, q_bar, payload=0.0, decoupled: bool = False
         j_bar = jnp.diag(act.Jm + ng**2 * jnp.diag(m))
     else:
         j_bar = jnp.diag(act.Jm) + ng[:, None] * m * ng[None, :]
-    a_r = spd_solve(j_bar, act.Jm[:, None] * block_rows(act.a))
+    rows = block_rows(act.a)
+    if leakage_damping:
+        m_used = jnp.diag(jnp.diag(m)) if decoupled else m
+        rows = rows.at[:, 2::3].add(act.f[:, None] * m_used * ng[None, :])
+    a_r = spd_solve(j_bar, act.Jm[:, None] * rows)
     b_r = spd_solve(j_bar, jnp.diag(act.Jm * act.input_gain_nominal))
     return a_r, b_r
 
 
-def nominal_model(plant: Plant, q_bar, payload=0.0, decoupled: bool = False):
+def nominal_model(plant: Plant, q_bar, payload=0.0, decoupled: bool = False, leakage_damping: bool = False):
     """(A_bar (3N, 3N), B_bar (3N, N)) of MODEL.md 4 at q_bar (rad), payload (kg)."""
-    return chain(*nominal_input_rows(plant, q_bar, payload, decoupled))
+    return chain(*nominal_input_rows(plant, q_bar, payload, decoupled, leakage_damping))

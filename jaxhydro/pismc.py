@@ -53,6 +53,7 @@ class PISMC(AbstractController):
         q_bar=None,
         payload_bar=0.0,
         c3=None,
+        leakage_damping=False,
     ) -> "PISMC":
         """Design on the nominal model at q_bar (default: mid-motion), payload_bar kg.
 
@@ -70,7 +71,7 @@ class PISMC(AbstractController):
         _checks.check_positive("gammas", gammas)
         _checks.check_positive("delta", delta)
         q_bar = reference.midpoint if q_bar is None else jnp.asarray(q_bar, dtype=float)
-        a_r, b_r = nominal_input_rows(plant, q_bar, payload_bar)
+        a_r, b_r = nominal_input_rows(plant, q_bar, payload_bar, leakage_damping=leakage_damping)
         if c3 is None:
             d = jnp.diag(b_r)
             c3 = jnp.sqrt(d[0] / d)

@@ -17,7 +17,8 @@ The rollout is a pure function of pytrees: it jit-compiles, vmaps over plants
 A run that goes wrong stops being integrated: from the first sample where the
 state is non-finite, the tracking error exceeds `max_error`, or |P_L| exceeds
 the supply pressure, the state is frozen and `status` says why (`Status`);
-`t_stop` is the time of that sample. Arrays therefore stay finite.
+`t_stop` is the time of that first failing sample (t_final for a run that
+finished). Arrays therefore stay finite.
 """
 
 from __future__ import annotations
@@ -33,11 +34,17 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from .controller import AbstractController
-from .plant import AbstractPlant
+from .plant import AbstractPlant, saturate
 
 
 class RK4(diffrax.AbstractERK):
-    """The classic fourth-order Runge-Kutta method (no error estimate: fixed steps)."""
+    """The classic fourth-order Runge-Kutta method as a diffrax solver (fixed steps:
+    no error estimate).
+
+    Like every diffrax Runge-Kutta solver it runs its stages in a checkpointed
+    loop: reverse-mode gradients work, forward mode (jax.jvp) through a rollout
+    does not. (A hand-unrolled RK4 was tried: 2x the compile time, no faster.)
+    """
 
     tableau: ClassVar[diffrax.ButcherTableau] = diffrax.ButcherTableau(
         c=np.array([0.5, 0.5, 1.0]),
@@ -69,8 +76,9 @@ class Status:
 class Summary(eqx.Module):
     """Running statistics over every control sample up to t_stop (not only the saved ones).
 
-    All (N,) per joint: rms_error, max_error (rad), rms_u (V), u_total_variation (V),
-    peak_load_pressure (Pa), saturated_fraction (of samples with |U| > U_max).
+    All (N,) per joint: rms_error, max_error (rad), rms_u (V), u_total_variation (V)
+    of the applied input, peak_load_pressure (Pa), saturated_fraction (of samples
+    whose commanded |U| exceeds U_max).
     """
 
     rms_error: Float[Array, " n"]
@@ -85,7 +93,7 @@ class SimResult(eqx.Module):
     """A rollout. S saved samples, N joints.
 
     t (S,) s; x (S, 3N) state; q, q_ref, error = q - q_ref (S, N) rad;
-    u (S, N) V commanded; sigma (S, N); load_pressure (S, N) Pa;
+    u (S, N) V applied (after the valve limit); sigma (S, N); load_pressure (S, N) Pa;
     status () int (see `Status`); t_stop () s; summary: `Summary`.
     """
 
@@ -121,7 +129,6 @@ class RolloutConfig:
     solver: diffrax.AbstractSolver
     rtol: float
     atol: float
-    max_error: float
     checkpoint: bool
     max_solver_steps: int
 
@@ -183,7 +190,7 @@ def simulate(
     cfg = RolloutConfig(
         n_steps=n_steps, dt=float(dt), substeps=int(substeps), mode=mode,
         save_every=int(save_every), solver=solver, rtol=float(rtol), atol=float(atol),
-        max_error=float(max_error), checkpoint=bool(checkpoint),
+        checkpoint=bool(checkpoint),
         max_solver_steps=int(max_solver_steps),
     )  # fmt: skip
     if x0 is None:
@@ -191,7 +198,7 @@ def simulate(
     x0 = jnp.asarray(x0)
     if x0.shape != (3 * n,):
         raise ValueError(f"x0 must have shape ({3 * n},), got {x0.shape}")
-    return _simulate(plant, controller, reference, x0, cfg)
+    return _simulate(plant, controller, reference, x0, jnp.asarray(max_error, x0.dtype), cfg)
 
 
 class _Acc(eqx.Module):
@@ -211,8 +218,10 @@ class _Acc(eqx.Module):
         z = jnp.zeros(n, dtype)
         return cls(jnp.zeros((), dtype), z, z, z, z, z, z, z)
 
-    def update(self, alive, err, u, p_l, u_max):
+    def update(self, alive, err, u_cmd, p_l, u_max):
+        """Add one sample; u_cmd is the commanded input, the statistics use the applied one."""
         a = alive.astype(err.dtype)
+        u = saturate(u_cmd, u_max)
         first = self.count == 0
         return _Acc(
             count=self.count + a,
@@ -222,7 +231,7 @@ class _Acc(eqx.Module):
             tv_u=self.tv_u + a * jnp.where(first, 0.0, jnp.abs(u - self.u_prev)),
             u_prev=jnp.where(alive, u, self.u_prev),
             peak_p=jnp.where(alive, jnp.maximum(self.peak_p, jnp.abs(p_l)), self.peak_p),
-            n_sat=self.n_sat + a * (jnp.abs(u) > u_max),
+            n_sat=self.n_sat + a * (jnp.abs(u_cmd) > u_max),
         )
 
     def summary(self) -> Summary:
@@ -250,74 +259,73 @@ def _integrate_period(plant, solver, x, u, t0, dt, substeps):
     """x(t0 + dt) under the held input u: `substeps` fixed solver steps."""
     term = diffrax.ODETerm(lambda t, y, args: plant.rhs(y, args))
     h = dt / substeps
-    state = solver.init(term, t0, t0 + h, x, u)
-    for i in range(substeps):
+
+    def one(i, carry):
+        y, state = carry
         ta = t0 + i * h
-        x, _, _, state, _ = solver.step(term, ta, ta + h, x, u, state, made_jump=False)
-    return x
+        y, _, _, state, _ = solver.step(term, ta, ta + h, y, u, state, made_jump=False)
+        return y, state
+
+    carry = (x, solver.init(term, t0, t0 + h, x, u))
+    if substeps == 1:  # no loop: lets XLA fuse the step into the control period
+        return one(0, carry)[0]
+    return jax.lax.fori_loop(0, substeps, one, carry)[0]
 
 
 @eqx.filter_jit
-def _simulate(plant, controller, reference, x0, cfg: RolloutConfig) -> SimResult:
+def _simulate(plant, controller, reference, x0, max_error, cfg: RolloutConfig) -> SimResult:
     if cfg.mode == "continuous":
-        return _simulate_continuous(plant, controller, reference, x0, cfg)
+        return _simulate_continuous(plant, controller, reference, x0, max_error, cfg)
     dtype = x0.dtype
-    n = plant.n_joints
     dt = jnp.asarray(cfg.dt, dtype)
 
-    def sample(carry, k):
-        """Control at sample k, then the plant over one period."""
-        x_k, cstate, status, t_stop, acc = carry
-        x = x_k
-        t = k * dt
-        u, info, cstate_new = controller.step(cstate, t, x, reference)
-        q = plant.joint_angles(x)
-        q_ref = reference(t)[0]
-        p_l = plant.load_pressure(x)
-        code = _sample_check(plant, x, q - q_ref, p_l, cfg.max_error)
+    def observe(t, x, cstate, status, t_stop, acc):
+        """The sample at time t: control, checks, statistics. Returns the sample's
+        record, whether the run is still alive, and the updated bookkeeping."""
+        u_cmd, info, cstate_new = controller.step(cstate, t, x, reference)
+        u = saturate(u_cmd, plant.input_limit)
+        q, q_ref, p_l = plant.joint_angles(x), reference(t)[0], plant.load_pressure(x)
+        code = _sample_check(plant, x, q - q_ref, p_l, max_error)
+        first_failure = (status == Status.FINISHED) & (code != Status.FINISHED)
         alive = (status == Status.FINISHED) & (code == Status.FINISHED)
-        status = jnp.where((status == Status.FINISHED) & ~alive, code, status)
-        t_stop = jnp.where(alive, t + dt, t_stop)
-        acc = acc.update(alive, q - q_ref, u, p_l, plant.input_limit)
-        x_next = _integrate_period(plant, cfg.solver, x, u, t, dt, cfg.substeps)
-        x = jnp.where(alive, x_next, x)
-        cstate = jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), cstate_new, cstate)
-        out = (t, x_k, q, q_ref, u, info.sigma, p_l)
-        return (x, cstate, status, t_stop, acc), out
+        status = jnp.where(first_failure, code, status)
+        t_stop = jnp.where(first_failure, t, t_stop)
+        acc = acc.update(alive, q - q_ref, u_cmd, p_l, plant.input_limit)
+        return (t, x, q, q_ref, u, info.sigma, p_l), alive, cstate_new, status, t_stop, acc
+
+    def sample(carry, k):
+        """Sample k, then the plant over one period under the held input."""
+        x, cstate, status, t_stop, acc = carry
+        t = k * dt
+        record, alive, cstate_new, status, t_stop, acc = observe(t, x, cstate, status, t_stop, acc)
+        x_next = _integrate_period(plant, cfg.solver, x, record[4], t, dt, cfg.substeps)
+        keep = lambda new, old: jnp.where(alive, new, old)  # freeze a failed run
+        carry = (keep(x_next, x), jax.tree_util.tree_map(keep, cstate_new, cstate), status, t_stop, acc)
+        return carry, record
 
     if cfg.checkpoint:
         sample = jax.checkpoint(sample)
 
     def block(carry, k0):
-        ks = k0 + jnp.arange(cfg.save_every)
-        carry, outs = jax.lax.scan(sample, carry, ks)
-        return carry, jax.tree_util.tree_map(lambda a: a[0], outs)
+        carry, records = jax.lax.scan(sample, carry, k0 + jnp.arange(cfg.save_every))
+        return carry, jax.tree_util.tree_map(lambda a: a[0], records)
 
     cstate = controller.init(jnp.zeros((), dtype), x0, reference)
-    carry = (x0, cstate, jnp.asarray(Status.FINISHED), jnp.zeros((), dtype), _Acc.zeros(n, dtype))
+    t_final = cfg.n_steps * dt
+    carry = (x0, cstate, jnp.asarray(Status.FINISHED), t_final, _Acc.zeros(plant.n_joints, dtype))
     n_blocks = cfg.n_steps // cfg.save_every
-    carry, outs = jax.lax.scan(block, carry, jnp.arange(n_blocks) * cfg.save_every)
-    # the final sample at t_final (state reached, control it would command)
+    carry, records = jax.lax.scan(block, carry, jnp.arange(n_blocks) * cfg.save_every)
+    # the final sample at t_final: the state reached and the control it would command
     x, cstate, status, t_stop, acc = carry
-    t_end = cfg.n_steps * dt
-    u, info, _ = controller.step(cstate, t_end, x, reference)
-    q, q_ref, p_l = plant.joint_angles(x), reference(t_end)[0], plant.load_pressure(x)
-    code = _sample_check(plant, x, q - q_ref, p_l, cfg.max_error)
-    alive = (status == Status.FINISHED) & (code == Status.FINISHED)
-    status = jnp.where(status == Status.FINISHED, code, status)
-    t_stop = jnp.where(alive, t_end, t_stop)
-    acc = acc.update(alive, q - q_ref, u, p_l, plant.input_limit)
-    final = (t_end, x, q, q_ref, u, info.sigma, p_l)
-    ts, xs, qs, qrefs, us, sigmas, pls = (
-        jnp.concatenate([a, b[None]]) for a, b in zip(outs, final)
-    )
+    final, _, _, status, t_stop, acc = observe(t_final, x, cstate, status, t_stop, acc)
+    ts, xs, qs, qrefs, us, sigmas, pls = (jnp.concatenate([a, b[None]]) for a, b in zip(records, final))
     return SimResult(
         t=ts, x=xs, q=qs, q_ref=qrefs, u=us, sigma=sigmas, load_pressure=pls,
         status=status, t_stop=t_stop, summary=acc.summary(),
     )  # fmt: skip
 
 
-def _simulate_continuous(plant, controller, reference, x0, cfg: RolloutConfig) -> SimResult:
+def _simulate_continuous(plant, controller, reference, x0, max_error, cfg: RolloutConfig) -> SimResult:
     dtype = x0.dtype
     n = plant.n_joints
 
@@ -343,11 +351,11 @@ def _simulate_continuous(plant, controller, reference, x0, cfg: RolloutConfig) -
         max_steps=cfg.max_solver_steps, throw=False,
     )  # fmt: skip
     xs, xis = sol.ys
-    u, info = jax.vmap(control)(ts, xs, xis)
+    u_cmd, info = jax.vmap(control)(ts, xs, xis)
     q = jax.vmap(plant.joint_angles)(xs)
     q_ref = jax.vmap(lambda t: reference(t)[0])(ts)
     p_l = jax.vmap(plant.load_pressure)(xs)
-    codes = jax.vmap(lambda x, e, p: _sample_check(plant, x, e, p, cfg.max_error))(xs, q - q_ref, p_l)
+    codes = jax.vmap(lambda x, e, p: _sample_check(plant, x, e, p, max_error))(xs, q - q_ref, p_l)
     codes = jnp.where(sol.result == diffrax.RESULTS.successful, codes, Status.SOLVER_FAILED)
     bad = codes != Status.FINISHED
     first = jnp.argmax(bad)
@@ -356,11 +364,12 @@ def _simulate_continuous(plant, controller, reference, x0, cfg: RolloutConfig) -
     alive = ~bad & (jnp.arange(len(ts)) < jnp.where(jnp.any(bad), first, len(ts)))
     # freeze after a failure, as the sampled mode does
     hold = lambda a: jnp.where(alive.reshape((-1,) + (1,) * (a.ndim - 1)), a, a[jnp.maximum(first - 1, 0)])
-    xs, q, u, sigma, p_l = hold(xs), hold(q), hold(u), hold(info.sigma), hold(p_l)
+    xs, q, u_cmd, sigma, p_l = hold(xs), hold(q), hold(u_cmd), hold(info.sigma), hold(p_l)
     acc = _Acc.zeros(n, dtype)
     acc = jax.lax.fori_loop(  # the same statistics over the samples
-        0, len(ts), lambda i, a: a.update(alive[i], q[i] - q_ref[i], u[i], p_l[i], plant.input_limit), acc
+        0, len(ts), lambda i, a: a.update(alive[i], q[i] - q_ref[i], u_cmd[i], p_l[i], plant.input_limit), acc
     )
+    u = saturate(u_cmd, plant.input_limit)
     return SimResult(
         t=ts, x=xs, q=q, q_ref=q_ref, u=u, sigma=sigma, load_pressure=p_l,
         status=status, t_stop=t_stop, summary=acc.summary(),

@@ -14,6 +14,8 @@ from jaxhydro import arm as arm_lib
 from jaxhydro.nominal import nominal_input_rows
 
 Q0 = jnp.array([-0.8, -1.5, -0.5])
+# one compiled gradient of the plant with respect to every parameter, shared by the tests
+GRAD_PARAMS = eqx.filter_jit(eqx.filter_grad(lambda p, x, u: jnp.sum(jh.plant_rhs(p, x, u) ** 2)))
 
 
 def rest_state(plant, q):
@@ -65,7 +67,6 @@ def test_valve_law_never_nan(plant0):
     dm, jm = plant0.actuators.Dm, plant0.actuators.Jm
     rhs = jax.jit(jh.plant_rhs)
     jac = jax.jit(jax.jacfwd(jh.plant_rhs, argnums=(1, 2)))
-    grad_params = eqx.filter_jit(eqx.filter_grad(lambda p, x_, u_: jnp.sum(jh.plant_rhs(p, x_, u_))))
     for target in (2.0, -2.0, 1.0, 0.999999):
         thm_dd = (target * plant0.actuators.Ps - p_l) * dm / jm
         xs = x.reshape(3, 3).at[:, 2].set(thm_dd).reshape(-1)
@@ -75,7 +76,7 @@ def test_valve_law_never_nan(plant0):
             assert np.all(np.isfinite(rhs(plant0, xs, u)))
             gx, gu = jac(plant0, xs, u)
             assert np.all(np.isfinite(gx)) and np.all(np.isfinite(gu))
-            gp = grad_params(plant0, xs, u)
+            gp = GRAD_PARAMS(plant0, xs, u)
             assert all(np.all(np.isfinite(l)) for l in jax.tree_util.tree_leaves(gp))
     # beyond supply, opening the valve towards the high side gives zero flow
     act = plant0.actuators
@@ -113,7 +114,7 @@ def test_vmap_over_payloads_and_grad_wrt_every_parameter(plant0):
     for xi, xd in zip(payloads, xdots):  # same as one at a time
         np.testing.assert_allclose(xd, jh.plant_rhs(jh.default_plant(payload=float(xi)), x, u), rtol=1e-12)
     assert not np.allclose(xdots[0], xdots[-1])  # payload matters
-    grads = eqx.filter_jit(eqx.filter_grad(lambda p: jnp.sum(jh.plant_rhs(p, x, u) ** 2)))(plant0)
+    grads = GRAD_PARAMS(plant0, x, u)
     leaves = jax.tree_util.tree_leaves_with_path(grads)
     assert len(leaves) >= 20
     for path, g in leaves:

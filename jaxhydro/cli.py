@@ -1,0 +1,51 @@
+"""The `jaxhydro` command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ._version import __version__
+
+
+def _reproduce(args) -> int:
+    from . import reproduce
+
+    report = reproduce.run(args.out)
+    return 0 if all(report["checks"].values()) or not args.strict else 1
+
+
+def _bench(args) -> int:
+    from benchmarks.__main__ import main as bench_main  # the suite lives in the repo's benchmarks/
+
+    return bench_main(args.rest)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="jaxhydro",
+        description="Simulate hydraulic robot manipulators under PISMC and IJC control (JAX).",
+    )
+    p.add_argument("--version", action="version", version=f"jaxhydro {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    r = sub.add_parser("reproduce", help="run the paper's experiment on the default arm; write figures and metrics")
+    r.add_argument("--out", default="reproduce_out", help="output folder (default: %(default)s)")
+    r.add_argument("--strict", action="store_true", help="exit 1 if any of the study's bars fails")
+    r.set_defaults(func=_reproduce)
+    b = sub.add_parser("bench", help="run the benchmark suite (same as python -m benchmarks)")
+    b.add_argument("rest", nargs=argparse.REMAINDER, help="arguments for the suite (see --help there)")
+    b.set_defaults(func=_bench)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 0
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

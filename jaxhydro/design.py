@@ -1,0 +1,155 @@
+"""Gain-design helpers for PISMC: MODEL.md 4-5, eqs. (27)-(28), (34), (38)-(40).
+
+* `uncertainty_bounds`: alpha = sup ||H X|| / ||X||, beta = sup ||E||, and mu,
+  the smallest eigenvalue of the symmetric part of C B_bar (I + E) (C B_bar)^-1,
+  estimated by sampling the payload range along the reference, with sgn(U)
+  from closed-loop runs or over all 2^N sign patterns (the worst case);
+* `certified_gammas`: the hitting-condition bounds with mu in the denominator
+  (the algebra of (53)), beside the paper's (38)-(40) that divide by (1 + beta);
+* `hitting_report`: how often sigma^T sigma' < 0 (34) held along a rollout
+  outside the boundary layer.
+
+Norms are spectral (2-norms) throughout.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .pismc import PISMC
+from .plant import Plant
+from .rollout import SimResult, simulate
+
+
+class UncertaintyBounds(eqx.Module):
+    """alpha, beta, mu over all samples; per-payload values (P,); kappa = cond(C B_bar)."""
+
+    payloads: Float[Array, " p"]
+    alpha_per_payload: Float[Array, " p"]
+    beta_per_payload: Float[Array, " p"]
+    mu_per_payload: Float[Array, " p"]
+    kappa: Float[Array, ""]
+
+    @property
+    def alpha(self):
+        return jnp.max(self.alpha_per_payload)
+
+    @property
+    def beta(self):
+        return jnp.max(self.beta_per_payload)
+
+    @property
+    def mu(self):
+        return jnp.min(self.mu_per_payload)
+
+
+def _pointwise(plant: Plant, ctrl: PISMC, x, sgn_u):
+    """(||H X|| / ||X||, ||E||, mu) at one state and one sign pattern of U."""
+    b_inv = jnp.linalg.inv(ctrl.b_bar_r)
+    f_r, b_r = plant.drift_and_input_matrix(x, sgn_u)
+    hx = b_inv @ (f_r - ctrl.a_bar_r @ x)
+    e = b_inv @ b_r - jnp.eye(len(sgn_u), dtype=x.dtype)
+    cb = ctrl.cb
+    p = cb @ (jnp.eye(len(sgn_u)) + e) @ jnp.linalg.inv(cb)
+    mu = jnp.linalg.eigvalsh(0.5 * (p + p.T))[0]
+    return jnp.linalg.norm(hx) / jnp.linalg.norm(x), jnp.linalg.norm(e, ord=2), mu
+
+
+@eqx.filter_jit
+def _bounds_at(plant, controller, xs, signs):
+    """Worst (alpha, beta, mu) over states xs (T, 3N) and sign patterns signs (T or 1, P, N)."""
+    signs = jnp.broadcast_to(signs, (xs.shape[0],) + signs.shape[-2:])
+    f = jax.vmap(jax.vmap(lambda x, s: _pointwise(plant, controller, x, s), (None, 0)))
+    a, b, m = f(xs, signs)
+    return a.max(), b.max(), m.min()
+
+
+def uncertainty_bounds(
+    plant: Plant,
+    controller: PISMC,
+    reference,
+    payloads=np.linspace(0.0, 10.0, 11),
+    t_final: float = 3.0,
+    n_times: int = 301,
+    signs: str = "closed_loop",
+) -> UncertaintyBounds:
+    """Estimate alpha, beta, mu at states X = Xd(t) on n_times points of [0, t_final].
+
+    signs: "closed_loop" takes sgn(U) from a rollout of `controller` on the
+    plant at each payload (same times); "all" takes the worst of the 2^N patterns.
+    """
+    if signs not in ("closed_loop", "all"):
+        raise ValueError(f"signs must be 'closed_loop' or 'all', got {signs!r}")
+    payloads = jnp.asarray(payloads, dtype=float)
+    n = plant.n_joints
+    ts = jnp.linspace(0.0, t_final, n_times)
+    xs = jax.vmap(lambda t: reference.motor_state(t, controller.n_g)[0])(ts)
+
+    if signs == "all":
+        sign_sets = [jnp.array(list(itertools.product((-1.0, 1.0), repeat=n)))] * len(payloads)
+    else:  # sgn(U) of a closed-loop run at each payload, at the same times
+        dt = 1e-3
+        stride = int(round(t_final / (n_times - 1) / dt))
+        if stride < 1 or abs(stride * dt * (n_times - 1) - t_final) > 1e-9:
+            raise ValueError("with signs='closed_loop', t_final / (n_times - 1) must be a multiple of 1 ms")
+        sign_sets = []
+        for xi in payloads:  # one compiled rollout serves every payload
+            # save_every=1 and slice: the same compiled rollout as a plain simulate call
+            res = simulate(plant.with_payload(xi), controller, reference, t_final, dt)
+            sign_sets.append(jnp.sign(res.u[::stride])[:, None, :])  # (T, 1 pattern, N)
+    a, b, m = zip(*(_bounds_at(plant.with_payload(xi), controller, xs, s) for xi, s in zip(payloads, sign_sets)))
+    a, b, m = jnp.stack(a), jnp.stack(b), jnp.stack(m)
+    return UncertaintyBounds(
+        payloads=payloads, alpha_per_payload=a, beta_per_payload=b, mu_per_payload=m,
+        kappa=jnp.linalg.cond(controller.cb),
+    )  # fmt: skip
+
+
+def certified_gammas(controller: PISMC, bounds: UncertaintyBounds, paper: bool = False):
+    """Lower bounds on (gamma1, gamma2, gamma3) for the hitting condition (34).
+
+    With mu (MODEL.md 5): g1 > (alpha ||CB|| + ||CBK||) / mu, g2 > alpha ||CB|| / mu,
+    g3 > beta ||CB|| / mu; inf when mu <= 0 (the theorem does not apply).
+    paper=True divides by (1 + beta) instead, as printed in (38)-(40).
+    """
+    cb = controller.cb
+    n_cb = jnp.linalg.norm(cb, ord=2)
+    n_cbk = jnp.linalg.norm(cb @ controller.k, ord=2)
+    alpha, beta, mu = bounds.alpha, bounds.beta, bounds.mu
+    den = (1 + beta) if paper else jnp.where(mu > 0, mu, 0.0)
+    num = jnp.stack([alpha * n_cb + n_cbk, alpha * n_cb, beta * n_cb])
+    return jnp.where(den > 0, num / jnp.where(den > 0, den, 1.0), jnp.inf)
+
+
+class HittingReport(eqx.Module):
+    """Samples outside the boundary layer (||sigma|| > width), and the fraction of
+    them where sigma^T sigma' < 0 held."""
+
+    n_outside: Float[Array, ""]
+    fraction_held: Float[Array, ""]
+    n_samples: Float[Array, ""]
+
+
+@eqx.filter_jit
+def hitting_report(plant, controller: PISMC, reference, result: SimResult) -> HittingReport:
+    """Evaluate the hitting condition (34) at every saved sample of `result` up to t_stop."""
+
+    def at(t, x, u, sigma):
+        xd, jd = controller.desired(t, reference)
+        xs = xd.reshape(-1, 3)
+        xd_dot = jnp.stack([xs[:, 1], xs[:, 2], jd], -1).reshape(-1)
+        s_dot = controller.sigma_rate(x, plant.rhs(x, u), xd, xd_dot)
+        return sigma @ s_dot < 0
+
+    held = jax.vmap(at)(result.t, result.x, result.u, result.sigma)
+    alive = result.ok | (result.t < result.t_stop)  # samples before the first failure
+    outside = alive & (jnp.linalg.norm(result.sigma, axis=-1) > controller.switching.width)
+    n_out = jnp.sum(outside)
+    frac = jnp.sum(outside & held) / jnp.maximum(n_out, 1)
+    return HittingReport(n_outside=n_out.astype(float), fraction_held=frac, n_samples=jnp.sum(alive).astype(float))

@@ -1,0 +1,184 @@
+"""The paper's experiment (sections III-IV) from one call: `jaxhydro reproduce`.
+
+PISMC and IJC on the default arm at 0 kg and 10 kg (Figs. 1-3), plus what the
+paper does not show: the unit-vector switching's chattering against the
+boundary layer's, the certified gammas from alpha, beta and mu and a rollout at
+them, the hitting condition along the runs, and the sampled-data loop against
+the continuous-time one.
+
+Outputs in `out_dir`: fig1_tracking.png, fig2_error_0kg.png,
+fig3_error_10kg.png, fig4_inputs_pressures.png, fig5_chattering.png,
+metrics.json (one record per controller, payload and joint) and report.json
+(everything else, with the pass/fail of each bar).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import design, metrics, plotting
+from .ijc import IJC
+from .pismc import PISMC
+from .plant import default_plant
+from .reference import CycloidalReference
+from .rollout import Status, simulate
+
+PAPER_MOTION = dict(q_start=[-0.8, -1.5, -0.5], q_goal=[1.0, 0.2, 1.2], duration=2.0)
+PAYLOADS = (0.0, 10.0)
+T_FINAL, DT = 3.0, 1e-3
+
+
+def _batched(plant, controller, reference, payloads, **kw):
+    """One rollout per payload. A loop, not vmap: the payload is a traced leaf, so
+    one compiled rollout serves every payload and compiling dominates here."""
+    return [simulate(plant.with_payload(xi), controller, reference, T_FINAL, DT, **kw) for xi in payloads]
+
+
+def _f(x):
+    return np.asarray(x).tolist()
+
+
+def run(out_dir="reproduce_out", log=print) -> dict:
+    """Run the study, write figures and JSON into out_dir, return the report dict."""
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    ref = CycloidalReference(**PAPER_MOTION)
+    plant = default_plant(payload=0.0)
+    ctrls = {
+        "PISMC": PISMC.design(plant, ref),
+        "IJC": IJC.design(plant, ref),
+        "PISMC unit-vector": PISMC.design(plant, ref, switching="unit"),
+    }
+    log("jaxhydro reproduce: default 3-DOF arm, paper motion, 1 kHz sampled loop, RK4 plant steps")
+    runs = {name: _batched(plant, c, ref, PAYLOADS) for name, c in ctrls.items()}
+    log(f"  closed-loop runs done ({time.perf_counter() - start:.1f} s)")
+
+    # uncertainty bounds and certified gammas (MODEL.md 4-5)
+    bounds = design.uncertainty_bounds(plant, ctrls["PISMC"], ref, payloads=np.linspace(0, 10, 11))
+    worst = design.uncertainty_bounds(plant, ctrls["PISMC"], ref, payloads=np.linspace(0, 10, 11), signs="all")
+    g_cert = design.certified_gammas(ctrls["PISMC"], bounds)
+    g_paper = design.certified_gammas(ctrls["PISMC"], bounds, paper=True)
+    ctrls["PISMC certified"] = PISMC.design(plant, ref, gammas=g_cert)
+    runs["PISMC certified"] = _batched(plant, ctrls["PISMC certified"], ref, PAYLOADS)
+    log(f"  bounds and certified run done ({time.perf_counter() - start:.1f} s)")
+
+    # sampled against continuous (boundary layer, adaptive Tsit5)
+    cont = _batched(plant, ctrls["PISMC"], ref, PAYLOADS, mode="continuous", rtol=1e-9, atol=1e-9)
+    gap = [float(jnp.max(jnp.abs(s.q - c.q))) for s, c in zip(runs["PISMC"], cont)]
+    log(f"  continuous-time check done ({time.perf_counter() - start:.1f} s)")
+
+    hitting = {
+        name: [design.hitting_report(plant.with_payload(xi), ctrls[name], ref, r) for xi, r in zip(PAYLOADS, runs[name])]
+        for name in ("PISMC", "PISMC unit-vector", "PISMC certified")
+    }
+    rows = [rec for name, rs in runs.items() for xi, r in zip(PAYLOADS, rs) for rec in metrics.records(r, name, xi)]
+    elapsed_runs = time.perf_counter() - start
+
+    # figures
+    at = lambda name, i: runs[name][i]
+    plotting.tracking({"PISMC": at("PISMC", 0), "IJC": at("IJC", 0)}, out / "fig1_tracking.png",
+                      "Fig. 1: joint tracking, payload 0 kg (PISMC and IJC on the reference)")
+    plotting.errors({"PISMC": at("PISMC", 0), "IJC": at("IJC", 0)}, out / "fig2_error_0kg.png",
+                    "Fig. 2: tracking error, payload 0 kg")
+    plotting.errors({"PISMC": at("PISMC", 1), "IJC": at("IJC", 1)}, out / "fig3_error_10kg.png",
+                    "Fig. 3: tracking error, payload 10 kg")
+    plotting.inputs_and_pressures(
+        {f"{c} {xi:.0f} kg": at(c, i) for c in ("PISMC", "IJC") for i, xi in enumerate(PAYLOADS)},
+        out / "fig4_inputs_pressures.png", "Valve inputs and load pressures, 0 and 10 kg",
+        u_max=float(plant.u_max), p_supply=float(plant.actuators.Ps[0]),
+    )  # fmt: skip
+    tv = lambda name, i: float(jnp.sum(runs[name][i].summary.u_total_variation))
+    unit_name = f"unit vector sigma/||sigma|| (TV(U) {tv('PISMC unit-vector', 1):.3g} V)"
+    bl_name = f"boundary layer delta = 2e4 (TV(U) {tv('PISMC', 1):.3g} V)"
+    plotting.inputs_and_pressures(
+        {unit_name: at("PISMC unit-vector", 1), bl_name: at("PISMC", 1)},
+        out / "fig5_chattering.png", "PISMC chattering at 10 kg, same gammas (1e3, 1e5, 1e5)",
+        u_max=float(plant.u_max), p_supply=float(plant.actuators.Ps[0]),
+        styles={unit_name: dict(color="C1", lw=0.4, alpha=0.6), bl_name: dict(color="C0", lw=1.5)},
+    )  # fmt: skip
+
+    def rms(name, i):
+        return np.asarray(runs[name][i].summary.rms_error)
+
+    def maxe(name, i):
+        return np.asarray(runs[name][i].summary.max_error)
+
+    def summary(name, i):
+        r = runs[name][i]
+        return dict(status=Status.name(r.status), rms_error_rad=_f(r.summary.rms_error),
+                    max_error_rad=_f(r.summary.max_error), saturated_fraction=_f(r.summary.saturated_fraction),
+                    u_total_variation=_f(r.summary.u_total_variation),
+                    peak_load_pressure_pa=_f(r.summary.peak_load_pressure))  # fmt: skip
+
+    ps = float(plant.actuators.Ps[0])
+    checks = {
+        "PISMC rms error <= IJC/10 on every joint, 0 and 10 kg": bool(
+            all(np.all(rms("PISMC", i) <= rms("IJC", i) / 10) for i in range(2))
+        ),
+        "PISMC max error < 1e-3 rad, 0 and 10 kg": bool(all(np.all(maxe("PISMC", i) < 1e-3) for i in range(2))),
+        "PISMC |P_L| < Ps and no valve saturation": bool(
+            all(
+                np.all(np.asarray(runs["PISMC"][i].summary.peak_load_pressure) < ps)
+                and np.all(np.asarray(runs["PISMC"][i].summary.saturated_fraction) == 0)
+                for i in range(2)
+            )
+        ),
+        "all default runs finished": bool(all(int(r.status) == Status.FINISHED for rs in runs.values() for r in rs)),
+        "sampled vs continuous < 1e-5 rad at 0 kg": gap[0] < 1e-5,
+        "sampled vs continuous < 1e-5 rad at 10 kg": gap[1] < 1e-5,
+    }
+    report = dict(
+        setup=dict(motion=PAPER_MOTION, t_final_s=T_FINAL, dt_s=DT, payloads_kg=list(PAYLOADS),
+                   pismc=dict(poles=[-80, -100, -120], gammas=[1e3, 1e5, 1e5], delta=2e4),
+                   ijc=dict(poles=[-70, -87.5, -105])),
+        runs={name: {f"{xi:.0f}kg": summary(name, i) for i, xi in enumerate(PAYLOADS)} for name in runs},
+        ratio_ijc_over_pismc_rms={f"{xi:.0f}kg": _f(rms("IJC", i) / rms("PISMC", i)) for i, xi in enumerate(PAYLOADS)},
+        chattering_total_variation_v={
+            f"{xi:.0f}kg": dict(boundary_layer=tv("PISMC", i), unit_vector=tv("PISMC unit-vector", i))
+            for i, xi in enumerate(PAYLOADS)
+        },
+        bounds=dict(
+            payloads_kg=_f(bounds.payloads), alpha=_f(bounds.alpha_per_payload), beta=_f(bounds.beta_per_payload),
+            mu_closed_loop_signs=_f(bounds.mu_per_payload), mu_worst_sign_pattern=_f(worst.mu_per_payload),
+            kappa_CB=float(bounds.kappa),
+        ),
+        certified_gammas=dict(mu_based=_f(g_cert), paper_1_plus_beta=_f(g_paper), working=[1e3, 1e5, 1e5]),
+        hitting_condition={
+            name: {f"{xi:.0f}kg": dict(samples=int(h.n_samples), outside_boundary_layer=int(h.n_outside),
+                                        fraction_held_outside=float(h.fraction_held))
+                   for xi, h in zip(PAYLOADS, hs)}
+            for name, hs in hitting.items()
+        },  # fmt: skip
+        sampled_vs_continuous_max_rad={f"{xi:.0f}kg": g for xi, g in zip(PAYLOADS, gap)},
+        checks=checks,
+        seconds=dict(runs_and_analysis=elapsed_runs, total=time.perf_counter() - start),
+    )
+    (out / "metrics.json").write_text(json.dumps(rows, indent=1))
+    (out / "report.json").write_text(json.dumps(report, indent=1))
+
+    log("")
+    log(metrics.format_table(rows))
+    log("")
+    log(f"alpha = {float(bounds.alpha):.3g}, beta = {float(bounds.beta):.3g}, kappa(C B_bar) = {float(bounds.kappa):.3g}")
+    log("mu (closed-loop signs) per payload 0..10 kg: " + " ".join(f"{m:.3g}" for m in _f(bounds.mu_per_payload)))
+    log(f"mu over all sign patterns: min {float(worst.mu):.3g}")
+    log("certified gammas (mu-based): " + ", ".join(f"{g:.3g}" for g in _f(g_cert))
+        + "  | paper's (1+beta) form: " + ", ".join(f"{g:.3g}" for g in _f(g_paper))
+        + "  | working: 1e3, 1e5, 1e5")  # fmt: skip
+    for i, xi in enumerate(PAYLOADS):
+        r = runs["PISMC certified"][i]
+        log(f"  certified run at {xi:.0f} kg: saturated {100 * float(jnp.mean(r.summary.saturated_fraction)):.1f} % "
+            f"of samples, max error {float(jnp.max(r.summary.max_error)):.3g} rad, "
+            f"TV(U) {float(jnp.sum(r.summary.u_total_variation)):.3g} V")  # fmt: skip
+    log("sampled vs continuous loop, max |dq|: " + ", ".join(f"{xi:.0f} kg {g:.3g} rad" for xi, g in zip(PAYLOADS, gap)))
+    for name, ok in checks.items():
+        log(f"  [{'pass' if ok else 'FAIL'}] {name}")
+    log(f"wrote {out}/ (figures, metrics.json, report.json) in {report['seconds']['total']:.1f} s")
+    return report

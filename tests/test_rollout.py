@@ -1,0 +1,198 @@
+"""Closed-loop rollout: exactness on the nominal linear plant, sampled vs
+continuous loop, per-run status, vmap, gradients, and bad input."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxhydro as jh
+from jaxhydro import design
+
+REF = jh.CycloidalReference(q_start=[-0.8, -1.5, -0.5], q_goal=[1.0, 0.2, 1.2], duration=2.0)
+T_SHORT = 0.5  # one horizon for the short runs: one compiled rollout serves them all
+
+
+@pytest.fixture(scope="module")
+def pismc(plant0):
+    return jh.PISMC.design(plant0, REF)
+
+
+@pytest.mark.parametrize("leakage_damping", [False, True])
+def test_nominal_linear_plant_is_tracked_exactly(plant0, leakage_damping):
+    """On Xdot = A_bar X + B_bar U, Omega is an exact feedforward: Z stays ~0
+    (continuous loop; the sampled loop adds the error of the hold, O(dt))."""
+    pismc = jh.PISMC.design(plant0, REF, leakage_damping=leakage_damping)
+    a, b = pismc.nominal
+    lin = jh.LinearPlant(A=a, B=b, n_g=plant0.n_g)
+    cont = jh.simulate(lin, pismc, REF, mode="continuous", rtol=1e-11, atol=1e-11)
+    assert int(cont.status) == jh.Status.FINISHED
+    assert float(jnp.max(jnp.abs(cont.error))) < 1e-8
+    assert float(jnp.max(jnp.abs(cont.sigma))) < 1e-6
+    assert float(jnp.max(jnp.abs(cont.sigma[0]))) < 1e-12  # starts on the surface
+
+
+def _loop_jacobian_eigs(plant, pismc, t):
+    """Eigenvalues of the continuous closed loop (X, eta), linearised on the reference at t."""
+    xd, jd = pismc.desired(t, REF)
+
+    def rhs(z):
+        u, _ = pismc.law(z[:9], xd, jd, z[9:])
+        return jnp.concatenate([plant.rhs(z[:9], u), pismc.integrand(z[:9], xd)])
+
+    z0 = jnp.concatenate([xd, jnp.zeros(3)])
+    assert float(jnp.max(jnp.abs(rhs(z0)))) < 1e-6  # rest on the goal is an equilibrium
+    return np.linalg.eigvals(np.asarray(jax.jacfwd(rhs)(z0)))
+
+
+def test_boundary_layer_needs_the_damped_nominal_on_a_linear_plant(plant0):
+    """A finding, kept as a property: inside the boundary layer (37) is a finite
+    gain rho/delta, which cannot hold the plain nominal's nearly undamped modes
+    (zeta 0.003) at rest; with the leakage-damping refinement it can. The
+    hydraulic plant itself is damped (see the other tests: it tracks and settles)."""
+    plain = jh.PISMC.design(plant0, REF)
+    refined = jh.PISMC.design(plant0, REF, leakage_damping=True)
+    lin = lambda c: jh.LinearPlant(*c.nominal, n_g=plant0.n_g)
+    assert _loop_jacobian_eigs(lin(plain), plain, 3.0).real.max() > 0
+    assert _loop_jacobian_eigs(lin(refined), refined, 3.0).real.max() < 0
+
+
+def test_default_pismc_tracks_and_sigma_starts_at_zero(plant10, pismc):
+    res = jh.simulate(plant10, pismc, REF)
+    assert int(res.status) == jh.Status.FINISHED
+    np.testing.assert_array_equal(res.sigma[0], 0.0)
+    np.testing.assert_array_equal(res.error[0], 0.0)
+    assert res.t.shape == (3001,) and res.x.shape == (3001, 9)
+    # the running summary equals the statistics of the saved samples
+    np.testing.assert_allclose(res.summary.rms_error, jnp.sqrt(jnp.mean(res.error**2, 0)), rtol=1e-12)
+    np.testing.assert_allclose(res.summary.max_error, jnp.max(jnp.abs(res.error), 0), rtol=1e-12)
+    np.testing.assert_allclose(res.summary.u_total_variation, jnp.sum(jnp.abs(jnp.diff(res.u, axis=0)), 0), rtol=1e-10)
+    assert np.all(np.asarray(res.summary.max_error) < 1e-3)
+    # save_every decimates the output, not the loop
+    dec = jh.simulate(plant10, pismc, REF, save_every=10)
+    np.testing.assert_allclose(dec.q, res.q[::10], rtol=0, atol=1e-14)
+    np.testing.assert_allclose(dec.summary.rms_error, res.summary.rms_error, rtol=1e-12)
+
+
+def test_plant_steps_are_converged(plant10, pismc):
+    one = jh.simulate(plant10, pismc, REF, t_final=T_SHORT)
+    four = jh.simulate(plant10, pismc, REF, t_final=T_SHORT, substeps=4)
+    assert float(jnp.max(jnp.abs(one.q - four.q))) < 1e-6
+
+
+def test_sampled_loop_converges_to_continuous_loop(plant0, plant10, pismc):
+    """Sampled (ZOH, 1 kHz) vs continuous control, boundary layer: the gap is the
+    hold itself, first order in dt."""
+    t_final = T_SHORT
+    cont = jh.simulate(plant10, pismc, REF, t_final, 1e-3, mode="continuous")
+    gaps = []
+    for dt, stride in ((1e-3, 1), (5e-4, 2)):
+        s = jh.simulate(plant10, pismc, REF, t_final, dt, save_every=stride)
+        gaps.append(float(jnp.max(jnp.abs(s.q - cont.q))))
+    assert 1.7 < gaps[0] / gaps[1] < 2.3, gaps
+    cont0 = jh.simulate(plant0, pismc, REF, t_final, 1e-3, mode="continuous")
+    s0 = jh.simulate(plant0, pismc, REF, t_final, 1e-3)
+    assert float(jnp.max(jnp.abs(s0.q - cont0.q))) < 1e-5
+
+
+def test_rollout_vmaps_over_payloads(plant0, pismc):
+    payloads = jnp.array([0.0, 4.0, 10.0])
+    run = lambda xi: jh.simulate(plant0.with_payload(xi), pismc, REF, t_final=T_SHORT)
+    batch = jax.vmap(run)(payloads)
+    assert batch.q.shape == (3, 501, 3)
+    for i, xi in enumerate(payloads):
+        single = run(xi)
+        np.testing.assert_allclose(batch.q[i], single.q, rtol=0, atol=1e-13)
+    assert not np.allclose(batch.error[0], batch.error[2])
+
+
+def test_gradient_matches_central_differences(plant10):
+    """d(sum of RMS errors)/d(poles, gammas) through design + rollout, boundary layer."""
+
+    def loss(poles, log_gammas):
+        c = jh.PISMC.design(jh.default_plant(), REF, poles=poles, gammas=jnp.exp(log_gammas))
+        r = jh.simulate(plant10, c, REF, t_final=0.3)
+        return jnp.sum(r.summary.rms_error) * 1e4
+
+    poles = jnp.array([[-80.0, -100.0, -120.0]] * 3)
+    lg = jnp.log(jnp.array([1e3, 1e5, 1e5]))
+    vg = eqx.filter_jit(jax.value_and_grad(loss, argnums=(0, 1)))
+    _, (gp, gg) = vg(poles, lg)
+    assert np.all(np.isfinite(gp)) and np.all(np.isfinite(gg))
+    f = lambda p, g: vg(p, g)[0]  # the same compiled function gives the values
+    for (i, j), h in (((0, 0), 1e-3), ((2, 1), 1e-3)):
+        e = jnp.zeros_like(poles).at[i, j].set(h)
+        fd = (f(poles + e, lg) - f(poles - e, lg)) / (2 * h)
+        np.testing.assert_allclose(gp[i, j], fd, rtol=1e-4)
+    for k in (1, 2):
+        e = jnp.zeros(3).at[k].set(1e-4)
+        fd = (f(poles, lg + e) - f(poles, lg - e)) / 2e-4
+        np.testing.assert_allclose(gg[k], fd, rtol=1e-4)
+
+
+def test_failed_runs_stop_and_say_why(pismc):
+    # pressure beyond supply: a low supply cannot hold the 10 kg arm up
+    weak = jh.default_plant(payload=10.0, Ps=3e6)
+    r = jh.simulate(weak, pismc, REF, t_final=T_SHORT)
+    assert int(r.status) == jh.Status.OVERPRESSURE
+    assert float(r.t_stop) < T_SHORT
+    assert all(np.all(np.isfinite(np.asarray(a))) for a in (r.x, r.u, r.q, r.load_pressure))
+    # divergence: a surface of the wrong sign pushes the error away
+    bad = jh.PISMC.design(jh.default_plant(), REF, c3=-1.0)
+    r = jh.simulate(jh.default_plant(U_max=jnp.inf, Ps=1e12), bad, REF, t_final=T_SHORT, max_error=0.05)
+    assert int(r.status) == jh.Status.DIVERGED
+    k = int(np.searchsorted(np.asarray(r.t), float(r.t_stop)))
+    assert 0 < k < len(r.t) - 1 and np.abs(r.error[k]).max() > 0.05 >= np.abs(r.error[k - 1]).max()
+    assert np.all(r.x[k:] == r.x[k])  # frozen from the failing sample on
+    assert np.all(np.isfinite(np.asarray(r.x)))
+    # non-finite start
+    x0 = REF.motor_state(0.0, pismc.n_g)[0].at[0].set(jnp.nan)
+    r = jh.simulate(jh.default_plant(), pismc, REF, t_final=T_SHORT, x0=x0)
+    assert int(r.status) == jh.Status.NONFINITE and float(r.t_stop) == 0.0
+    # batched: statuses are per sample, not averaged
+    runs = jax.vmap(lambda ps: jh.simulate(jh.default_plant(payload=10.0, Ps=ps), pismc, REF, t_final=T_SHORT))(
+        jnp.array([14e6, 3e6])
+    )
+    np.testing.assert_array_equal(runs.status, [jh.Status.FINISHED, jh.Status.OVERPRESSURE])
+
+
+def test_hitting_condition_rate_matches_finite_differences(plant10, pismc):
+    """sigma' from the plant (used for (34)) against d/dt of sigma along a continuous run."""
+    dt = 1e-4
+    r = jh.simulate(plant10, pismc, REF, t_final=0.02, dt=dt, mode="continuous", rtol=1e-12, atol=1e-12)
+    k = np.arange(20, 180, 20)
+    fd = (r.sigma[k + 1] - r.sigma[k - 1]) / (2 * dt)
+    for kk, f in zip(k, fd):
+        xd, jd = pismc.desired(r.t[kk], REF)
+        xs = xd.reshape(3, 3)
+        xd_dot = jnp.stack([xs[:, 1], xs[:, 2], jd], -1).reshape(-1)
+        rate = pismc.sigma_rate(r.x[kk], plant10.rhs(r.x[kk], r.u[kk]), xd, xd_dot)
+        np.testing.assert_allclose(rate, f, rtol=1e-3, atol=1e-3 * float(jnp.max(jnp.abs(f))))
+    rep = design.hitting_report(plant10, pismc, REF, r)
+    assert 0 <= float(rep.fraction_held) <= 1 and int(rep.n_samples) == len(r.t)
+
+
+@pytest.mark.parametrize(
+    "kw, match",
+    [
+        (dict(dt=0.0), "dt must be a positive finite"),
+        (dict(dt=-1e-3), "dt must be a positive finite"),
+        (dict(t_final=0.0), "t_final must be a positive finite"),
+        (dict(t_final=5e-4), r"t_final \(0.0005 s\) must be at least dt"),
+        (dict(t_final=1.0005), "whole number of control periods"),
+        (dict(substeps=0), "substeps must be an integer >= 1"),
+        (dict(save_every=7), "save_every must be an integer >= 1 that divides"),
+        (dict(mode="exact"), "mode must be"),
+        (dict(x0=jnp.zeros(6)), r"x0 must have shape \(9,\)"),
+    ],
+)
+def test_bad_rollout_settings(plant0, pismc, kw, match):
+    with pytest.raises(ValueError, match=match):
+        jh.simulate(plant0, pismc, REF, **kw)
+
+
+def test_reference_of_wrong_length(plant0, pismc):
+    short = jh.CycloidalReference(q_start=[0.0, 0.0], q_goal=[1.0, 1.0], duration=1.0)
+    with pytest.raises(ValueError, match="reference has 2 joints, the plant 3"):
+        jh.simulate(plant0, pismc, short)
