@@ -16,7 +16,15 @@ def _reproduce(args) -> int:
 
 
 def _bench(args) -> int:
-    from benchmarks.__main__ import main as bench_main  # the suite lives in the repo's benchmarks/
+    import os
+    import pathlib
+
+    # the suite lives in the repository's benchmarks/ folder, not in the package
+    if not (pathlib.Path.cwd() / "benchmarks" / "__main__.py").exists():
+        print("jaxhydro bench: run it from the repository root (where benchmarks/ is)", file=sys.stderr)
+        return 2
+    sys.path.insert(0, os.getcwd())
+    from benchmarks.__main__ import main as bench_main
 
     return bench_main(args.rest)
 

@@ -138,7 +138,9 @@ class Plant(AbstractPlant):
 
     def with_payload(self, payload) -> "Plant":
         """The same plant carrying `payload` kg at the tool."""
-        return eqx.tree_at(lambda p: p.arm.payload, self, _as_float(payload))
+        return eqx.tree_at(
+            lambda p: p.arm.payload, self, jnp.asarray(payload, dtype=self.arm.payload.dtype)
+        )
 
     def split(self, x):
         """(thm, thm', thm'') each (N,) from the state (3N,)."""

@@ -17,36 +17,14 @@ def _style(name, styles=None):
     return STYLE.get(name.split(" ")[0], {})
 
 
-def tracking(results: dict, path, title: str):
-    """Joint angles of each named result against the reference, one panel per joint."""
-    first = next(iter(results.values()))
-    n = first.q.shape[-1]
+def _per_joint(results: dict, path, title: str, draw, ylabel):
+    """One panel per joint; draw(ax, j) fills panel j."""
+    n = next(iter(results.values())).q.shape[-1]
     fig, axes = plt.subplots(n, 1, figsize=(8, 2.6 * n), sharex=True)
-    for j, ax in enumerate(np.atleast_1d(axes)):
-        ax.plot(first.t, first.q_ref[:, j], label="reference", **STYLE["reference"])
-        for name, r in results.items():
-            ax.plot(r.t, r.q[:, j], label=name, lw=1.2, **_style(name))
-        ax.set_ylabel(f"q{j + 1} (rad)")
-        ax.grid(alpha=0.3)
-    axes[0].legend(loc="best", fontsize=8)
-    axes[0].set_title(title)
-    axes[-1].set_xlabel("time (s)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def errors(results: dict, path, title: str):
-    """|q - q_ref| of each named result on a log axis, one panel per joint."""
-    first = next(iter(results.values()))
-    n = first.q.shape[-1]
-    fig, axes = plt.subplots(n, 1, figsize=(8, 2.6 * n), sharex=True)
-    for j, ax in enumerate(np.atleast_1d(axes)):
-        for name, r in results.items():
-            e = np.abs(np.asarray(r.q[:, j] - r.q_ref[:, j]))
-            ax.semilogy(r.t, np.maximum(e, 1e-12), label=name, lw=1.0, **_style(name))
-        ax.set_ylabel(f"|e{j + 1}| (rad)")
-        ax.set_ylim(1e-9, None)
+    axes = np.atleast_1d(axes)
+    for j, ax in enumerate(axes):
+        draw(ax, j)
+        ax.set_ylabel(ylabel.format(j=j + 1))
         ax.grid(alpha=0.3, which="both")
     axes[0].legend(loc="best", fontsize=8)
     axes[0].set_title(title)
@@ -54,6 +32,30 @@ def errors(results: dict, path, title: str):
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def tracking(results: dict, path, title: str):
+    """Joint angles of each named result against the reference, one panel per joint."""
+    first = next(iter(results.values()))
+
+    def draw(ax, j):
+        ax.plot(first.t, first.q_ref[:, j], label="reference", **STYLE["reference"])
+        for name, r in results.items():
+            ax.plot(r.t, r.q[:, j], label=name, lw=1.2, **_style(name))
+
+    _per_joint(results, path, title, draw, "q{j} (rad)")
+
+
+def errors(results: dict, path, title: str):
+    """|q - q_ref| of each named result on a log axis, one panel per joint."""
+
+    def draw(ax, j):
+        for name, r in results.items():
+            e = np.abs(np.asarray(r.q[:, j] - r.q_ref[:, j]))
+            ax.semilogy(r.t, np.maximum(e, 1e-12), label=name, lw=1.0, **_style(name))
+        ax.set_ylim(1e-9, None)
+
+    _per_joint(results, path, title, draw, "|e{j}| (rad)")
 
 
 def inputs_and_pressures(results: dict, path, title: str, u_max=None, p_supply=None, styles=None):

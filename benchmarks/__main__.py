@@ -1,0 +1,79 @@
+"""python -m benchmarks [NAMES...] [options]: run the benchmark suite.
+
+NAMES: throughput, baselines, roofline, gradient (default: all, in that order).
+Results go to benchmarks/results/<name>.json as each case finishes; rerunning
+resumes (cases already there are kept) unless --fresh. A table is printed and
+benchmarks/results/summary.png drawn at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+NAMES = ("throughput", "baselines", "roofline", "gradient")
+
+
+def parse(argv):
+    p = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n")[0])
+    p.add_argument("names", nargs="*", help=f"benchmarks to run, from {', '.join(NAMES)} (default: all)")
+    p.add_argument("--batches", default="1,16,256,4096,16384", help="throughput batch sizes (default: %(default)s)")
+    p.add_argument("--baseline-batches", default="16,256", help="NumPy baseline batch sizes (default: %(default)s)")
+    p.add_argument("--horizons", default="1,3,10", help="gradient horizons in s (default: %(default)s)")
+    p.add_argument("--grad-batch", type=int, default=64)
+    p.add_argument("--roofline-batch", type=int, default=4096)
+    p.add_argument("--repeats", type=int, default=3, help="timed repeats after warm-up (default: %(default)s)")
+    p.add_argument("--budget", type=float, default=60.0, help="seconds of repeats per case before stopping early")
+    p.add_argument("--fresh", action="store_true", help="discard earlier results instead of resuming")
+    args = p.parse_args(argv)
+    unknown = [n for n in args.names if n not in NAMES]
+    if unknown:
+        p.error(f"unknown benchmark(s) {unknown}; choose from {', '.join(NAMES)}")
+
+    def sizes(text, what):
+        try:
+            vals = [int(v) for v in text.split(",") if v]
+        except ValueError:
+            p.error(f"{what} must be comma-separated integers, got {text!r}")
+        if not vals or min(vals) < 1:
+            p.error(f"{what} must be integers >= 1, got {text!r}")
+        return vals
+
+    args.batches = sizes(args.batches, "--batches")
+    args.baseline_batches = sizes(args.baseline_batches, "--baseline-batches")
+    for what in ("grad_batch", "roofline_batch", "repeats"):
+        if getattr(args, what) < 1:
+            p.error(f"--{what.replace('_', '-')} must be >= 1, got {getattr(args, what)}")
+    try:
+        args.horizons = [float(v) for v in args.horizons.split(",") if v]
+    except ValueError:
+        p.error(f"--horizons must be comma-separated seconds, got {args.horizons!r}")
+    if not args.horizons or min(args.horizons) <= 0:
+        p.error("--horizons must be positive")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse(sys.argv[1:] if argv is None else argv)
+    from . import report, suite  # after parsing: bad arguments fail before JAX starts
+
+    names = args.names or list(NAMES)
+    log = lambda msg: print(msg, flush=True)
+    results = {}
+    for name in names:
+        log(f"[{name}]")
+        if name == "throughput":
+            results[name] = suite.throughput(args.batches, args.repeats, args.budget, args.fresh, log)
+        elif name == "baselines":
+            results[name] = suite.baselines(args.baseline_batches, args.repeats, args.budget, args.fresh, log)
+        elif name == "roofline":
+            results[name] = suite.roofline(args.roofline_batch, args.fresh, log, results.get("throughput"))
+        elif name == "gradient":
+            results[name] = suite.gradient(args.horizons, args.grad_batch, args.repeats, args.budget, args.fresh, log)
+    print(report.table())
+    report.figure()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,244 @@
+"""The benchmarks: throughput, baselines, roofline, gradient.
+
+Every benchmark runs the paper's setup (default arm, PISMC with boundary
+layer, cycloidal motion, dt = 1 ms) with payloads drawn uniformly in [0, 10] kg,
+and writes results/<name>.json as each case finishes; a rerun skips the cases
+already in the file unless --fresh is given (a long run resumes).
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxhydro as jh
+
+from . import common, numpy_model
+
+T_FINAL, DT = 3.0, 1e-3
+N_STEPS = int(round(T_FINAL / DT))
+MOTION = dict(q_start=[-0.8, -1.5, -0.5], q_goal=[1.0, 0.2, 1.2], duration=2.0)
+
+
+def setup(dtype=jnp.float64):
+    ref = jh.CycloidalReference(**MOTION)
+    plant = jh.default_plant()
+    ctrl = jh.PISMC.design(plant, ref)
+    return jh.astype(plant, dtype), jh.astype(ctrl, dtype), jh.astype(ref, dtype)
+
+
+def payloads(batch, dtype=jnp.float64):
+    return jnp.asarray(np.random.default_rng(0).uniform(0.0, 10.0, batch), dtype=dtype)
+
+
+def batch_rollout(plant, ctrl, ref, t_final=T_FINAL, **kw):
+    """payloads (B,) -> per-sample RMS errors (B, N) and statuses; only the summary is kept."""
+    n_steps = int(round(t_final / DT))
+
+    def one(xi):
+        r = jh.simulate(plant.with_payload(xi), ctrl, ref, t_final, DT, save_every=n_steps, **kw)
+        return r.summary.rms_error, r.status
+
+    return jax.vmap(one)
+
+
+def batch_angles(plant, ctrl, ref, t_final):
+    """payloads (B,) -> joint angles (B, S, N), every sample saved (for the agreement checks)."""
+    return jax.vmap(lambda xi: jh.simulate(plant.with_payload(xi), ctrl, ref, t_final, DT).q)
+
+
+# --- throughput --------------------------------------------------------------
+def throughput(batches, repeats, budget_s, fresh, log):
+    name = "throughput"
+    res = {} if fresh else common.load(name)
+    res.setdefault("cases", {})
+    res["machine"] = common.machine()
+    res["setup"] = dict(t_final_s=T_FINAL, dt_s=DT, steps=N_STEPS, controller="PISMC boundary layer", solver="RK4, 1 step per period")
+    for dtype in (jnp.float64, jnp.float32):
+        plant, ctrl, ref = setup(dtype)
+        for b in batches:
+            key = f"{jnp.dtype(dtype).name}/{b}"
+            if key in res["cases"]:
+                log(f"  throughput {key}: done before, kept")
+                continue
+            timing, (rms, status), _ = common.time_jax(
+                batch_rollout(plant, ctrl, ref), payloads(b, dtype), repeats=repeats, budget_s=budget_s
+            )
+            t = timing["median_s"]
+            case = dict(
+                dtype=jnp.dtype(dtype).name, batch=b, **timing,
+                trajectories_per_s=b / t, sample_steps_per_s=b * N_STEPS / t,
+                finished=int(np.sum(np.asarray(status) == jh.Status.FINISHED)),
+                max_rms_error_rad=float(np.max(np.asarray(rms))),
+            )  # fmt: skip
+            res["cases"][key] = case
+            common.save(name, res)
+            log(f"  throughput {key}: {case['trajectories_per_s']:.1f} traj/s, "
+                f"{case['sample_steps_per_s']:.3g} sample-steps/s (compile {timing['compile_s']:.1f} s)")  # fmt: skip
+    return res
+
+
+# --- baselines ---------------------------------------------------------------
+class BaselineMismatch(RuntimeError):
+    pass
+
+
+def _check(name, a, b, tol=1e-6):
+    err = float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
+    if not err <= tol:
+        raise BaselineMismatch(f"baseline {name} disagrees with jaxhydro by {err:.3g} rad (> {tol:g}): not timed")
+    return err
+
+
+def baselines(batches, repeats, budget_s, fresh, log, check_t=0.5, numpy_steps=300, ivp_steps=100, ivp_samples=2, loop_samples=16):
+    """jaxhydro against NumPy (vectorised), solve_ivp (per sample) and a loop of jitted single rollouts."""
+    name = "baselines"
+    res = {} if fresh else common.load(name)
+    res["machine"] = common.machine()
+    res.setdefault("cases", {})
+    plant, ctrl, ref = setup()
+    # 1. agreement, before any timing
+    xi = payloads(4)
+    q_jax = np.asarray(batch_angles(plant, ctrl, ref, check_t)(xi))  # (B, S, N)
+    q_np = np.moveaxis(numpy_model.numpy_rollout(plant, ctrl, ref, np.asarray(xi), check_t, DT), 0, 1)
+    agree = dict(numpy=_check("numpy", q_np, q_jax))
+    ivp_t = ivp_steps * DT
+    q_ivp = numpy_model.solve_ivp_rollout(plant, ctrl, ref, float(xi[0]), ivp_t, DT, rtol=1e-8, atol=1e-8)
+    agree["solve_ivp"] = _check("solve_ivp", q_ivp, q_jax[0, : ivp_steps + 1])
+    single = jax.jit(lambda x: jh.simulate(plant.with_payload(x), ctrl, ref, check_t, DT).q)
+    agree["loop_of_jitted"] = _check("loop", np.stack([single(x) for x in xi]), q_jax, tol=1e-12)
+    res["agreement_max_abs_rad"] = agree
+    common.save(name, res)
+    log(f"  baselines agree with jaxhydro (max |dq| rad): {agree}")
+
+    cases = res["cases"]
+    # 2. per-trajectory times (3 s motion); NumPy and solve_ivp timed on the first control periods
+    if "solve_ivp" not in cases:
+        t = common.time_python(
+            lambda: [numpy_model.solve_ivp_rollout(plant, ctrl, ref, float(x), ivp_t, DT, rtol=1e-8, atol=1e-8)
+                     for x in payloads(ivp_samples)], repeats=1, budget_s=budget_s)  # fmt: skip
+        per = t["median_s"] / ivp_samples * (N_STEPS / ivp_steps)
+        cases["solve_ivp"] = dict(timing=t, samples=ivp_samples, steps_timed=ivp_steps, s_per_trajectory=per,
+                                  trajectories_per_s=1 / per, tolerances="rtol = atol = 1e-8, RK45 per period")  # fmt: skip
+        common.save(name, res)
+    log(f"  solve_ivp: {cases['solve_ivp']['s_per_trajectory']:.3g} s per trajectory")
+    if "loop_of_jitted" not in cases:
+        full = jax.jit(lambda x: jh.simulate(plant.with_payload(x), ctrl, ref, T_FINAL, DT, save_every=N_STEPS).summary.rms_error)
+        xs = payloads(loop_samples)
+        jax.block_until_ready(full(xs[0]))
+        t = common.time_python(lambda: [jax.block_until_ready(full(x)) for x in xs], repeats=repeats, budget_s=budget_s)
+        per = t["median_s"] / loop_samples
+        cases["loop_of_jitted"] = dict(timing=t, samples=loop_samples, s_per_trajectory=per, trajectories_per_s=1 / per)
+        common.save(name, res)
+    log(f"  loop of jitted single rollouts: {cases['loop_of_jitted']['trajectories_per_s']:.1f} traj/s")
+    for b in batches:
+        key = f"numpy/{b}"
+        if key not in cases:
+            xs = np.asarray(payloads(b))
+            t = common.time_python(lambda: numpy_model.numpy_rollout(plant, ctrl, ref, xs, numpy_steps * DT, DT),
+                                   repeats=repeats, budget_s=budget_s)  # fmt: skip
+            per = t["median_s"] / b * (N_STEPS / numpy_steps)
+            cases[key] = dict(timing=t, batch=b, steps_timed=numpy_steps, s_per_trajectory=per, trajectories_per_s=1 / per)
+            common.save(name, res)
+        log(f"  numpy batch {b}: {cases[key]['trajectories_per_s']:.2f} traj/s")
+    return res
+
+
+# --- roofline ----------------------------------------------------------------
+def matmul_gflops(n=2048, repeats=5):
+    a = jnp.asarray(np.random.default_rng(0).normal(size=(n, n)))
+    timing, _, _ = common.time_jax(lambda x: x @ x, a, repeats=repeats)
+    return 2 * n**3 / timing["median_s"] / 1e9
+
+
+def _flops(fn, *args):
+    cost = jax.jit(fn).lower(*args).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return float(cost.get("flops", float("nan")))
+
+
+def roofline(batch, fresh, log, throughput_res=None):
+    """FLOPs per sample-step from XLA's cost analysis against the measured matmul rate.
+
+    cost_analysis counts a loop body once: the rollout's scan body once, and
+    inside it diffrax's Runge-Kutta stage loop once. So the step is costed in
+    parts: the plant right-hand side (x 4 RK4 stages) and the rest of a control
+    period (controller, load pressure, checks, statistics), each compiled
+    alone, and checked against the whole rollout's figure (which counts one stage).
+    """
+    name = "roofline"
+    plant, ctrl, ref = setup()
+    xs = payloads(batch)
+    x0 = jnp.tile(ref.motor_state(0.5, ctrl.n_g)[0], (batch, 1))
+    u0 = jnp.ones((batch, plant.n_joints))
+    rhs = _flops(jax.vmap(lambda xi, x, u: plant.with_payload(xi).rhs(x, u)), xs, x0, u0) / batch
+    state = jax.vmap(lambda x: ctrl.init(0.0, x, ref))(x0)
+
+    def rest(xi, x, st):
+        p = plant.with_payload(xi)
+        u, info, st = ctrl.step(st, 0.5, x, ref)
+        return u, info.sigma, st, p.load_pressure(x), p.joint_angles(x) - ref(0.5)[0]
+
+    other = _flops(jax.vmap(rest), xs, x0, state) / batch
+    rk4_axpy = 4 * 2 * 3 * plant.n_joints  # stage combinations, negligible
+    per_step = 4 * rhs + other + rk4_axpy
+    whole_once = _flops(batch_rollout(plant, ctrl, ref), xs) / batch
+    tp = (throughput_res or common.load("throughput")).get("cases", {}).get(f"float64/{batch}")
+    peak = matmul_gflops()
+    achieved = per_step * tp["sample_steps_per_s"] / 1e9 if tp else float("nan")
+    res = dict(
+        machine=common.machine(), batch=batch,
+        flops_rhs=rhs, flops_rest_of_period=other, flops_per_sample_step=per_step,
+        flops_rollout_cost_analysis_loop_bodies_once=whole_once,
+        flops_per_trajectory=per_step * N_STEPS,
+        sample_steps_per_s=tp["sample_steps_per_s"] if tp else None,
+        achieved_gflops=achieved, matmul_gflops_float64=peak, fraction_of_matmul=achieved / peak,
+    )  # fmt: skip
+    common.save(name, res)
+    log(f"  roofline: {per_step:.0f} FLOP/sample-step (rhs {rhs:.0f} x 4 + {other:.0f}), achieved "
+        f"{achieved:.2f} GFLOP/s, matmul {peak:.1f} GFLOP/s -> {100 * achieved / peak:.1f} %")  # fmt: skip
+    return res
+
+
+# --- gradient ----------------------------------------------------------------
+def gradient(horizons, batch, repeats, budget_s, fresh, log, max_temp_gb=12.0):
+    """d(batch cost)/d(gammas, poles) through design and rollout, relative to the forward pass."""
+    name = "gradient"
+    res = {} if fresh else common.load(name)
+    res["machine"] = common.machine()
+    res.setdefault("cases", {})
+    plant, _, ref = setup()
+    xs = payloads(batch)
+    theta0 = (jnp.log(jnp.array([1e3, 1e5, 1e5])), jnp.array([[-80.0, -100.0, -120.0]] * 3))
+
+    for horizon in horizons:
+        for ckpt in (False, True):
+            key = f"{horizon:g}s/{'checkpoint' if ckpt else 'plain'}"
+            if key in res["cases"]:
+                log(f"  gradient {key}: done before, kept")
+                continue
+
+            def cost(theta, xs):
+                c = jh.PISMC.design(jh.default_plant(), ref, poles=theta[1], gammas=jnp.exp(theta[0]))
+                rms, _ = batch_rollout(plant, c, ref, t_final=horizon, checkpoint=ckpt)(xs)
+                return jnp.mean(rms)
+
+            grad_fn = jax.grad(cost)
+            compiled = jax.jit(grad_fn).lower(theta0, xs).compile()
+            mem = compiled.memory_analysis()
+            temp_gb = (mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes) / 1e9
+            case = dict(horizon_s=horizon, checkpoint=ckpt, batch=batch, peak_memory_gb_xla=temp_gb)
+            if temp_gb > max_temp_gb:
+                case["skipped"] = f"needs {temp_gb:.1f} GB > {max_temp_gb} GB allowed here"
+            else:
+                g_t, _, _ = common.time_jax(grad_fn, theta0, xs, repeats=repeats, budget_s=budget_s)
+                f_t, _, _ = common.time_jax(cost, theta0, xs, repeats=repeats, budget_s=budget_s)
+                case.update(gradient=g_t, forward=f_t, ratio=g_t["median_s"] / f_t["median_s"])
+            res["cases"][key] = case
+            common.save(name, res)
+            msg = case.get("skipped") or f"grad/forward {case['ratio']:.2f}"
+            log(f"  gradient {key}: {msg}, peak memory {temp_gb:.2f} GB (XLA memory analysis)")
+    return res
