@@ -8,7 +8,6 @@ already in the file unless --fresh is given (a long run resumes).
 
 from __future__ import annotations
 
-import time
 
 import jax
 import jax.numpy as jnp

@@ -335,8 +335,8 @@ def _simulate_continuous(plant, controller, reference, x0, max_error, cfg: Rollo
 
     def rhs(t, y, args):
         x, xi = y
-        u, _ = control(t, x, xi)
-        xd, _ = controller.desired(t, reference)
+        xd, jd = controller.desired(t, reference)
+        u, _ = controller.law(x, xd, jd, xi)
         return plant.rhs(x, u), controller.integrand(x, xd)
 
     xd0, _ = controller.desired(jnp.zeros((), dtype), reference)

@@ -1,7 +1,6 @@
 """Rigid-arm dynamics (MODEL.md 1): closed forms, invariants and energy balance."""
 
 import diffrax
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -7,10 +7,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 import jaxhydro as jh
-from jaxhydro import arm as arm_lib
 from jaxhydro.nominal import nominal_input_rows
 
 Q0 = jnp.array([-0.8, -1.5, -0.5])
