@@ -1,6 +1,11 @@
 """python -m benchmarks [NAMES...] [options]: run the benchmark suite.
 
-NAMES: throughput, baselines, roofline, gradient (default: all, in that order).
+NAMES: throughput, breakdown, baselines, roofline, gradient (default: all but
+baselines, in that order; the baselines take about 20 minutes).
+
+The suite runs with one XLA host device per CPU core (it sets
+XLA_FLAGS=--xla_force_host_platform_device_count=<cores> unless XLA_FLAGS is
+set), so that throughput can be measured on 1 device and sharded over all.
 Results go to benchmarks/results/<name>.json as each case finishes; rerunning
 resumes (cases already there are kept) unless --fresh. A table is printed and
 benchmarks/results/summary.png drawn at the end.
@@ -9,19 +14,23 @@ benchmarks/results/summary.png drawn at the end.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
-NAMES = ("throughput", "baselines", "roofline", "gradient")
+NAMES = ("throughput", "breakdown", "baselines", "roofline", "gradient")
+DEFAULT = ("throughput", "breakdown", "roofline", "gradient")
 
 
 def parse(argv):
     p = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n")[0])
     p.add_argument("names", nargs="*", help=f"benchmarks to run, from {', '.join(NAMES)} (default: all)")
-    p.add_argument("--batches", default="1,16,256,4096,16384", help="throughput batch sizes (default: %(default)s)")
+    p.add_argument("--batches", default="1,1024,4096,16384", help="throughput batch sizes (default: %(default)s)")
+    p.add_argument("--devices", default="1,all", help="device counts to shard the throughput batch over; 'all' = every host device (default: %(default)s)")
+    p.add_argument("--breakdown-batch", type=int, default=1024, help="batch of the per-component timing (default: %(default)s)")
     p.add_argument("--baseline-batches", default="16,256", help="NumPy baseline batch sizes (default: %(default)s)")
     p.add_argument("--horizons", default="1,3,10", help="gradient horizons in s (default: %(default)s)")
-    p.add_argument("--grad-batch", type=int, default=64)
-    p.add_argument("--roofline-batch", type=int, default=4096)
+    p.add_argument("--grad-batch", type=int, default=64, help="batch of the gradient benchmark (default: %(default)s)")
+    p.add_argument("--roofline-batch", type=int, default=4096, help="batch whose throughput the roofline uses (default: %(default)s)")
     p.add_argument("--repeats", type=int, default=3, help="timed repeats after warm-up (default: %(default)s)")
     p.add_argument("--budget", type=float, default=60.0, help="seconds of repeats per case before stopping early")
     p.add_argument("--fresh", action="store_true", help="discard earlier results instead of resuming")
@@ -41,7 +50,7 @@ def parse(argv):
 
     args.batches = sizes(args.batches, "--batches")
     args.baseline_batches = sizes(args.baseline_batches, "--baseline-batches")
-    for what in ("grad_batch", "roofline_batch", "repeats"):
+    for what in ("grad_batch", "roofline_batch", "breakdown_batch", "repeats"):
         if getattr(args, what) < 1:
             p.error(f"--{what.replace('_', '-')} must be >= 1, got {getattr(args, what)}")
     try:
@@ -53,17 +62,33 @@ def parse(argv):
     return args
 
 
+def host_devices():
+    """One XLA host device per core unless the user set XLA_FLAGS (before JAX starts)."""
+    if "XLA_FLAGS" not in os.environ:
+        os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
+
+
 def main(argv=None) -> int:
     args = parse(sys.argv[1:] if argv is None else argv)
+    host_devices()
+    import jax
+
     from . import report, suite  # after parsing: bad arguments fail before JAX starts
 
-    names = args.names or list(NAMES)
+    n_dev = jax.device_count()
+    devices = sorted({n_dev if d == "all" else int(d) for d in args.devices.split(",") if d})
+    if not devices or min(devices) < 1 or max(devices) > n_dev:
+        print(f"--devices must name counts from 1 to {n_dev} (or 'all'), got {args.devices!r}", file=sys.stderr)
+        return 2
+    names = args.names or list(DEFAULT)
     log = lambda msg: print(msg, flush=True)
     results = {}
     for name in names:
         log(f"[{name}]")
         if name == "throughput":
-            results[name] = suite.throughput(args.batches, args.repeats, args.budget, args.fresh, log)
+            results[name] = suite.throughput(args.batches, devices, args.repeats, args.budget, args.fresh, log)
+        elif name == "breakdown":
+            results[name] = suite.breakdown(args.breakdown_batch, log)
         elif name == "baselines":
             results[name] = suite.baselines(args.baseline_batches, args.repeats, args.budget, args.fresh, log)
         elif name == "roofline":

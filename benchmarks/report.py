@@ -6,17 +6,20 @@ from . import common
 
 
 def table() -> str:
-    tp, bl, rf, gr = (common.load(n) for n in ("throughput", "baselines", "roofline", "gradient"))
+    tp, bl, rf, gr, bd = (common.load(n) for n in ("throughput", "baselines", "roofline", "gradient", "breakdown"))
     lines = []
     if tp:
         m = tp["machine"]
         lines += [f"machine: {m['cpu']}, {m['cores']} cores, jax {m['jax']}, {m['device']}", ""]
-        lines += [f"{'dtype':<8}{'batch':>7}{'traj/s':>10}{'sample-steps/s':>16}{'median s':>10}{'spread s':>16}{'compile s':>11}"]
+        lines += [f"{'dtype':<8}{'devices':>8}{'batch':>7}{'traj/s':>10}{'sample-steps/s':>16}{'median s':>10}{'spread s':>16}{'compile s':>11}"]
         for c in tp["cases"].values():
             lines.append(
-                f"{c['dtype']:<8}{c['batch']:>7}{c['trajectories_per_s']:>10.1f}{c['sample_steps_per_s']:>16.3g}"
+                f"{c['dtype']:<8}{c.get('devices', 1):>8}{c['batch']:>7}{c['trajectories_per_s']:>10.1f}{c['sample_steps_per_s']:>16.3g}"
                 f"{c['median_s']:>10.3f}{c['min_s']:>8.3f}-{c['max_s']:<7.3f}{c['compile_s']:>11.1f}"
             )
+    if bd:
+        lines += ["", f"one control period by component (batch {bd['batch']}, float64, us per sample):"]
+        lines += [f"  {k:<44}{v:>8.3f}" for k, v in bd["parts_us_per_sample"].items()]
     if bl.get("cases"):
         lines += ["", "baselines (per trajectory of the 3 s motion):"]
         best = max((c["trajectories_per_s"] for c in tp.get("cases", {}).values() if c["dtype"] == "float64"), default=None)
@@ -48,9 +51,17 @@ def figure():
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for dtype, style in (("float64", "o-"), ("float32", "s--")):
-        cs = sorted((c for c in tp["cases"].values() if c["dtype"] == dtype), key=lambda c: c["batch"])
-        if cs:
-            ax.loglog([c["batch"] for c in cs], [c["trajectories_per_s"] for c in cs], style, label=f"jaxhydro vmap, {dtype}")
+        for d, color in ((1, "C0"), (2, "C1")):
+            cs = sorted((c for c in tp["cases"].values() if c["dtype"] == dtype and c.get("devices", 1) == d),
+                        key=lambda c: c["batch"])  # fmt: skip
+            if cs:
+                ax.loglog([c["batch"] for c in cs], [c["trajectories_per_s"] for c in cs], style, color=color,
+                          label=f"jit(vmap(simulate)), {dtype}, {d} device{'s' * (d > 1)}")  # fmt: skip
+    before = common.load("before/throughput").get("cases", {})
+    cs = sorted((c for c in before.values() if c["dtype"] == "float64"), key=lambda c: c["batch"])
+    if cs:
+        ax.loglog([c["batch"] for c in cs], [c["trajectories_per_s"] for c in cs], "x:", color="grey",
+                  label="before (reference path), float64, 1 device")  # fmt: skip
     bl = common.load("baselines").get("cases", {})
     for k, c in bl.items():
         ax.axhline(c["trajectories_per_s"], lw=0.8, ls=":", color="grey")

@@ -1,4 +1,4 @@
-"""The benchmarks: throughput, baselines, roofline, gradient.
+"""The benchmarks: throughput, breakdown, baselines, roofline, gradient.
 
 Every benchmark runs the paper's setup (default arm, PISMC with boundary
 layer, cycloidal motion, dt = 1 ms) with payloads drawn uniformly in [0, 10] kg,
@@ -8,6 +8,7 @@ already in the file unless --fresh is given (a long run resumes).
 
 from __future__ import annotations
 
+import time
 
 import jax
 import jax.numpy as jnp
@@ -50,33 +51,99 @@ def batch_angles(plant, ctrl, ref, t_final):
 
 
 # --- throughput --------------------------------------------------------------
-def throughput(batches, repeats, budget_s, fresh, log):
+def sharded(x, n_devices):
+    """x placed on the first n_devices host devices, batch axis split (a 1-D mesh)."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    mesh = Mesh(np.array(jax.devices()[:n_devices]), ("batch",))
+    return jax.device_put(x, NamedSharding(mesh, PartitionSpec("batch")))
+
+
+def throughput(batches, devices, repeats, budget_s, fresh, log):
+    """jax.jit(jax.vmap(simulate)) over payload batches, the batch sharded over 1 or more devices."""
     name = "throughput"
     res = {} if fresh else common.load(name)
     res.setdefault("cases", {})
     res["machine"] = common.machine()
-    res["setup"] = dict(t_final_s=T_FINAL, dt_s=DT, steps=N_STEPS, controller="PISMC boundary layer", solver="RK4, 1 step per period")
+    res["setup"] = dict(t_final_s=T_FINAL, dt_s=DT, steps=N_STEPS, controller="PISMC boundary layer",
+                        solver="RK4, 1 step per period", idiom="jax.jit(jax.vmap(lambda xi: jh.simulate(...)))",
+                        sharding="jax.device_put(payloads, NamedSharding(Mesh(devices, ('batch',)), P('batch')))")  # fmt: skip
     for dtype in (jnp.float64, jnp.float32):
         plant, ctrl, ref = setup(dtype)
-        for b in batches:
-            key = f"{jnp.dtype(dtype).name}/{b}"
-            if key in res["cases"]:
-                log(f"  throughput {key}: done before, kept")
-                continue
-            timing, (rms, status), _ = common.time_jax(
-                batch_rollout(plant, ctrl, ref), payloads(b, dtype), repeats=repeats, budget_s=budget_s
-            )
-            t = timing["median_s"]
-            case = dict(
-                dtype=jnp.dtype(dtype).name, batch=b, **timing,
-                trajectories_per_s=b / t, sample_steps_per_s=b * N_STEPS / t,
-                finished=int(np.sum(np.asarray(status) == jh.Status.FINISHED)),
-                max_rms_error_rad=float(np.max(np.asarray(rms))),
-            )  # fmt: skip
-            res["cases"][key] = case
-            common.save(name, res)
-            log(f"  throughput {key}: {case['trajectories_per_s']:.1f} traj/s, "
-                f"{case['sample_steps_per_s']:.3g} sample-steps/s (compile {timing['compile_s']:.1f} s)")  # fmt: skip
+        for d in devices:
+            for b in batches:
+                if b % d or (b == 1 and d > 1):
+                    continue
+                key = f"{jnp.dtype(dtype).name}/{d}dev/{b}"
+                if key in res["cases"]:
+                    log(f"  throughput {key}: done before, kept")
+                    continue
+                timing, (rms, status), _ = common.time_jax(
+                    batch_rollout(plant, ctrl, ref), sharded(payloads(b, dtype), d), repeats=repeats, budget_s=budget_s
+                )
+                t = timing["median_s"]
+                case = dict(
+                    dtype=jnp.dtype(dtype).name, devices=d, batch=b, **timing,
+                    trajectories_per_s=b / t, sample_steps_per_s=b * N_STEPS / t,
+                    finished=int(np.sum(np.asarray(status) == jh.Status.FINISHED)),
+                    max_rms_error_rad=float(np.max(np.asarray(rms))),
+                )  # fmt: skip
+                res["cases"][key] = case
+                common.save(name, res)
+                log(f"  throughput {key}: {case['trajectories_per_s']:.1f} traj/s "
+                    f"(trace + compile {timing['compile_s']:.1f} s)")  # fmt: skip
+    return res
+
+
+# --- breakdown of one control period -------------------------------------------
+def breakdown(batch, log, periods=200):
+    """Time per sample of each part of one control period at `batch` (float64), each
+    part looped `periods` times in a scan under vmap, as in the rollout."""
+    from jaxhydro.kernels.plant import PlantKernel
+
+    plant, ctrl, ref = setup()
+    xs = payloads(batch)
+    x0 = ref.motor_state(0.5, ctrl.n_g)[0]
+    ts = jnp.arange(N_STEPS + 1) * DT
+    u0 = (jnp.asarray(0.5),) * 3
+
+    def looped(body):
+        def per_sample(xi):
+            kern = PlantKernel.build(plant.with_payload(xi))
+            x = tuple(x0[i] * (1 + 1e-3 * xi) for i in range(9))
+            return jax.lax.scan(lambda c, k: (body(kern, c, k), None), x, jnp.arange(periods))[0]
+        return jax.vmap(per_sample)
+
+    def rhs(kern, x, k):
+        return tuple(a + 1e-9 * b for a, b in zip(x, kern.rhs(x, u0)))
+
+    def arm_terms(kern, x, k):  # T, h, M and P_L at the sample: once per RK4 stage
+        t, h, m, p = kern.terms(x)
+        return tuple(a + 1e-12 * (t[i % 3] + h[i % 3] + p[i % 3]) for i, a in enumerate(x))
+
+    state = ctrl.init(0.0, x0, ref)
+    xd_tab, jd_tab = jax.vmap(lambda t: ctrl.desired(t, ref))(ts)
+
+    def controller(kern, x, k):
+        u, _, _ = ctrl.step_desired(state, k * DT, jnp.stack(x), xd_tab[k], jd_tab[k])
+        return tuple(a + 1e-12 * u[i % 3] for i, a in enumerate(x))
+
+    def reference_table(xi):  # once per rollout: the whole horizon
+        return jax.vmap(lambda t: ctrl.desired(t, ref))(ts)
+
+    res = dict(machine=common.machine(), batch=batch, dtype="float64", parts_us_per_sample={})
+    for part, fn in (("rhs (one RK4 stage)", looped(rhs)), ("arm terms T, h, M, P_L", looped(arm_terms)),
+                     ("controller step (PISMC)", looped(controller))):  # fmt: skip
+        timing, _, _ = common.time_jax(fn, xs, repeats=3)
+        res["parts_us_per_sample"][part] = timing["median_s"] / periods / batch * 1e6
+    timing, _, _ = common.time_jax(reference_table, xs[:1], repeats=3)
+    res["parts_us_per_sample"]["reference table (per rollout, per period)"] = timing["median_s"] / N_STEPS * 1e6
+    tp = common.load("throughput").get("cases", {}).get(f"float64/1dev/{batch}")
+    if tp:
+        res["parts_us_per_sample"]["whole period (throughput, 1 device)"] = 1e6 / tp["sample_steps_per_s"]
+    common.save("breakdown", res)
+    for part, us in res["parts_us_per_sample"].items():
+        log(f"  {part}: {us:.3f} us per sample")
     return res
 
 
@@ -173,7 +240,10 @@ def roofline(batch, fresh, log, throughput_res=None):
     xs = payloads(batch)
     x0 = jnp.tile(ref.motor_state(0.5, ctrl.n_g)[0], (batch, 1))
     u0 = jnp.ones((batch, plant.n_joints))
-    rhs = _flops(jax.vmap(lambda xi, x, u: plant.with_payload(xi).rhs(x, u)), xs, x0, u0) / batch
+    from jaxhydro.kernels.plant import PlantKernel
+
+    kernel_rhs = lambda xi, x, u: PlantKernel.build(plant.with_payload(xi)).rhs(tuple(x), tuple(u))
+    rhs = _flops(jax.vmap(kernel_rhs), xs, x0, u0) / batch
     state = jax.vmap(lambda x: ctrl.init(0.0, x, ref))(x0)
 
     def rest(xi, x, st):
@@ -185,7 +255,7 @@ def roofline(batch, fresh, log, throughput_res=None):
     rk4_axpy = 4 * 2 * 3 * plant.n_joints  # stage combinations, negligible
     per_step = 4 * rhs + other + rk4_axpy
     whole_once = _flops(batch_rollout(plant, ctrl, ref), xs) / batch
-    tp = (throughput_res or common.load("throughput")).get("cases", {}).get(f"float64/{batch}")
+    tp = (throughput_res or common.load("throughput")).get("cases", {}).get(f"float64/2dev/{batch}")
     peak = matmul_gflops()
     achieved = per_step * tp["sample_steps_per_s"] / 1e9 if tp else float("nan")
     res = dict(
@@ -204,32 +274,38 @@ def roofline(batch, fresh, log, throughput_res=None):
 
 # --- gradient ----------------------------------------------------------------
 def gradient(horizons, batch, repeats, budget_s, fresh, log, max_temp_gb=12.0):
-    """d(batch cost)/d(gammas, poles) through design and rollout, relative to the forward pass."""
+    """d(mean RMS error of a batch)/d(poles, log gammas, log delta) through design and
+    rollout, against the forward pass of the same batch; peak memory from XLA."""
     name = "gradient"
     res = {} if fresh else common.load(name)
     res["machine"] = common.machine()
     res.setdefault("cases", {})
     plant, _, ref = setup()
     xs = payloads(batch)
-    theta0 = (jnp.log(jnp.array([1e3, 1e5, 1e5])), jnp.array([[-80.0, -100.0, -120.0]] * 3))
+    theta0 = (jnp.array([[-80.0, -100.0, -120.0]] * 3), jnp.log(jnp.array([1e3, 1e5, 1e5])), jnp.log(2e4))
 
     for horizon in horizons:
-        for ckpt in (False, True):
+        for ckpt in (True, False):
             key = f"{horizon:g}s/{'checkpoint' if ckpt else 'plain'}"
             if key in res["cases"]:
                 log(f"  gradient {key}: done before, kept")
                 continue
 
             def cost(theta, xs):
-                c = jh.PISMC.design(jh.default_plant(), ref, poles=theta[1], gammas=jnp.exp(theta[0]))
+                poles, log_gammas, log_delta = theta
+                c = jh.PISMC.design(jh.default_plant(), ref, poles=poles, gammas=jnp.exp(log_gammas),
+                                    delta=jnp.exp(log_delta))  # fmt: skip
                 rms, _ = batch_rollout(plant, c, ref, t_final=horizon, checkpoint=ckpt)(xs)
                 return jnp.mean(rms)
 
             grad_fn = jax.grad(cost)
+            t0 = time.perf_counter()
             compiled = jax.jit(grad_fn).lower(theta0, xs).compile()
+            grad_compile = time.perf_counter() - t0
             mem = compiled.memory_analysis()
             temp_gb = (mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes) / 1e9
-            case = dict(horizon_s=horizon, checkpoint=ckpt, batch=batch, peak_memory_gb_xla=temp_gb)
+            case = dict(horizon_s=horizon, checkpoint=ckpt, batch=batch, peak_memory_gb_xla=temp_gb,
+                        gradient_compile_s=grad_compile)  # fmt: skip
             if temp_gb > max_temp_gb:
                 case["skipped"] = f"needs {temp_gb:.1f} GB > {max_temp_gb} GB allowed here"
             else:
@@ -239,5 +315,5 @@ def gradient(horizons, batch, repeats, budget_s, fresh, log, max_temp_gb=12.0):
             res["cases"][key] = case
             common.save(name, res)
             msg = case.get("skipped") or f"grad/forward {case['ratio']:.2f}"
-            log(f"  gradient {key}: {msg}, peak memory {temp_gb:.2f} GB (XLA memory analysis)")
+            log(f"  gradient {key}: {msg}, peak memory {temp_gb:.3f} GB, gradient compile {grad_compile:.1f} s")
     return res

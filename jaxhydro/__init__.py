@@ -34,7 +34,7 @@ from .switching import AbstractSwitching, BoundaryLayer, Tanh, UnitVector
 from .controller import AbstractController, ControlInfo, ControllerState
 from .pismc import PISMC
 from .ijc import IJC
-from .rollout import RK4, SimResult, Status, Summary, simulate
+from .rollout import RK4, SimResult, Status, Summary, simulate, simulate_batch
 
 __all__ = [
     "__version__",
@@ -53,6 +53,7 @@ __all__ = [
     "Tanh",
     "UnitVector",
     "simulate",
+    "simulate_batch",
     "AbstractPlant",
     "Actuators",
     "Arm",

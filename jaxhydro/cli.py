@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from ._version import __version__
@@ -46,7 +47,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def host_devices() -> None:
+    """One XLA host device per CPU core (so batches shard over all cores), unless the
+    user set XLA_FLAGS. Must run before JAX starts its CPU backend."""
+    if "XLA_FLAGS" not in os.environ:
+        os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
+
+
 def main(argv=None) -> int:
+    host_devices()
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -10,7 +10,8 @@ A controller is a small pytree with
 from which the base class derives the sampled-data pair
 
 * `init(t0, x0, reference) -> state`,
-* `step(state, t, x, reference) -> (u, info, state)`,
+* `step(state, t, x, reference) -> (u, info, state)` (and `step_desired`,
+  the same with the reference already evaluated),
 
 advancing xi by the trapezoid rule between samples, and the continuous-time
 form the rollout integrates with the plant. A new controller is one subclass.
@@ -67,7 +68,10 @@ class AbstractController(eqx.Module):
 
     def step(self, state: ControllerState, t, x, reference):
         """One control period: integral by the trapezoid rule, then the law."""
-        xd, jd = self.desired(t, reference)
+        return self.step_desired(state, t, x, *self.desired(t, reference))
+
+    def step_desired(self, state: ControllerState, t, x, xd, jd):
+        """`step` with the desired state xd and jerk jd given (e.g. tabulated in advance)."""
         rate = self.integrand(x, xd)
         xi = state.xi + 0.5 * (t - state.t) * (state.rate + rate)
         u, info = self.law(x, xd, jd, xi)

@@ -30,6 +30,9 @@ class PISMC(AbstractController):
 
     a_bar_r, b_bar_r: nominal input rows (N, 3N), (N, N). c: surface C (N, 3N).
     k: state feedback K (N, 3N). gammas: (3,) of (37). switching: s(sigma).
+    Derived at design time (so that no matrix is inverted per control period):
+    b_bar_inv = B_bar_r^-1, cb_inv = (C B_bar)^-1, integral_gain = C (A_bar + B_bar K).
+    Build a new controller with `design` rather than editing fields in place.
     """
 
     n_g: Float[Array, " n"]
@@ -39,6 +42,9 @@ class PISMC(AbstractController):
     k: Float[Array, "n 3n"]
     gammas: Float[Array, " 3"]
     switching: AbstractSwitching
+    b_bar_inv: Float[Array, "n n"]
+    cb_inv: Float[Array, "n n"]
+    integral_gain: Float[Array, "n 3n"]
 
     @classmethod
     def design(
@@ -81,14 +87,19 @@ class PISMC(AbstractController):
             cond = np.linalg.cond(np.asarray(cb))
             if not np.isfinite(cond) or cond > 1e12:
                 raise ValueError(f"C B_bar must be nonsingular, its condition number is {cond:.3g}")
+        k = place_poles(a_r, b_r, poles)
+        a, b = chain(a_r, b_r)
         return cls(
             n_g=plant.n_g,
             a_bar_r=a_r,
             b_bar_r=b_r,
             c=c,
-            k=place_poles(a_r, b_r, poles),
+            k=k,
             gammas=gammas,
             switching=make_switching(switching, delta),
+            b_bar_inv=jnp.linalg.inv(b_r),
+            cb_inv=jnp.linalg.inv(cb),
+            integral_gain=c @ (a + b @ k),
         )
 
     # --- derived matrices (cheap; XLA hoists them out of the loop) -------------
@@ -102,14 +113,8 @@ class PISMC(AbstractController):
         """C B_bar."""
         return self.c[:, 2::3] @ self.b_bar_r
 
-    @property
-    def integral_gain(self) -> Float[Array, "n 3n"]:
-        """C (A_bar + B_bar K), the rate of eta per unit Z."""
-        a, b = self.nominal
-        return self.c @ (a + b @ self.k)
-
     def omega(self, xd, jd):
-        return feedforward(jnp.linalg.inv(self.b_bar_r), self.a_bar_r, xd, jd)
+        return feedforward(self.b_bar_inv, self.a_bar_r, xd, jd)
 
     def integrand(self, x, xd):
         return self.integral_gain @ (x - xd)
@@ -123,7 +128,7 @@ class PISMC(AbstractController):
         sigma = self.c @ z - xi
         g1, g2, g3 = self.gammas
         rho = g1 * safe_norm(z) + g2 * safe_norm(xd) + g3 * safe_norm(omega)
-        u = -jnp.linalg.solve(self.cb, rho * self.switching(sigma)) + omega
+        u = -self.cb_inv @ (rho * self.switching(sigma)) + omega
         return u, ControlInfo(sigma=sigma, rho=rho)
 
     def sigma_rate(self, x, xdot, xd, xd_dot):

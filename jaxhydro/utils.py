@@ -13,3 +13,13 @@ def astype(tree, dtype):
         return x
 
     return jax.tree_util.tree_map(cast, tree)
+
+
+def where(pred, a, b):
+    """jnp.where for the hot loops: `lax.select` when shapes and dtypes already
+    agree (no jitted wrapper to trace and batch per call), jnp.where otherwise."""
+    a, b = jnp.asarray(a), jnp.asarray(b)
+    pred = jnp.asarray(pred)
+    if a.shape == b.shape == pred.shape and a.dtype == b.dtype:
+        return jax.lax.select(pred, a, b)
+    return jnp.where(pred, a, b)

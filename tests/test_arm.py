@@ -57,20 +57,26 @@ def test_gravity_is_gradient_of_closed_form_potential(rng):
 
 def test_mass_matrix_spd_and_skew_symmetry(rng, plant10):
     arm = plant10.arm
-    for _ in range(10):
-        q = jnp.asarray(rng.uniform(-np.pi, np.pi, 3))
-        qd = jnp.asarray(rng.normal(size=3))
+
+    @jax.jit
+    def quantities(q, qd):
         m = arm_lib.mass_matrix(arm, q)
-        assert np.allclose(m, m.T, rtol=0, atol=1e-14)
-        assert np.linalg.eigvalsh(np.asarray(m)).min() > 0
         mdot = jax.jvp(lambda q_: arm_lib.mass_matrix(arm, q_), (q,), (qd,))[1]
         c = arm_lib.coriolis_matrix(arm, q, qd)
-        s = mdot - 2 * c
-        np.testing.assert_allclose(s, -s.T, atol=1e-12 * np.abs(mdot).max())
-        # and D = C q' is the Lagrangian one: d/dt dL/dqd - dL/dq without gravity
+        # D = C q' is the Lagrangian one: d/dt dL/dqd - dL/dq without gravity
         lagrange = jax.jvp(lambda q_: arm_lib.mass_matrix(arm, q_) @ qd, (q,), (qd,))[1] - jax.grad(
             lambda q_: arm_lib.kinetic_energy(arm, q_, qd)
         )(q)
+        return m, mdot, c, lagrange
+
+    for _ in range(10):
+        q = jnp.asarray(rng.uniform(-np.pi, np.pi, 3))
+        qd = jnp.asarray(rng.normal(size=3))
+        m, mdot, c, lagrange = quantities(q, qd)
+        assert np.allclose(m, m.T, rtol=0, atol=1e-14)
+        assert np.linalg.eigvalsh(np.asarray(m)).min() > 0
+        s = mdot - 2 * c
+        np.testing.assert_allclose(s, -s.T, atol=1e-12 * np.abs(mdot).max())
         np.testing.assert_allclose(c @ qd, lagrange, rtol=1e-12, atol=1e-12)
 
 

@@ -9,11 +9,23 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxhydro as jh
+from jaxhydro.kernels.arm import ArmSpec
+from jaxhydro.kernels.plant import PlantKernel
 from jaxhydro.nominal import nominal_input_rows
 
 Q0 = jnp.array([-0.8, -1.5, -0.5])
+_PLANT = jh.default_plant()
+_SPEC = ArmSpec.from_arm(_PLANT.arm, _PLANT.gravity)
+
+
+def kernel_rhs(plant, x, u):
+    """Xdot of (16) from the fast kernel the rollout integrates (held to plant_rhs elsewhere)."""
+    return jnp.stack(PlantKernel.build(plant, _SPEC).rhs(tuple(x), tuple(u)))
+
+
 # one compiled gradient of the plant with respect to every parameter, shared by the tests
-GRAD_PARAMS = eqx.filter_jit(eqx.filter_grad(lambda p, x, u: jnp.sum(jh.plant_rhs(p, x, u) ** 2)))
+# (the kernel's: it is what the rollout differentiates, and it compiles in seconds)
+GRAD_PARAMS = eqx.filter_jit(eqx.filter_grad(lambda p, x, u: jnp.sum(kernel_rhs(p, x, u) ** 2)))
 
 
 def rest_state(plant, q):
@@ -118,8 +130,8 @@ def test_vmap_over_payloads_and_grad_wrt_every_parameter(plant0):
     for path, g in leaves:
         assert np.all(np.isfinite(g)), path
     # a gradient against central differences, for the bulk modulus of joint 2
-    f = lambda b: jnp.sum(jh.plant_rhs(jh.default_plant(beta_e=jnp.array([1e9, b, 1e9])), x, u))
-    g = jax.grad(f)(1e9)
+    f = jax.jit(lambda b: jnp.sum(kernel_rhs(jh.default_plant(beta_e=jnp.array([1e9, b, 1e9])), x, u)))
+    g = jax.jit(jax.grad(f))(1e9)
     fd = (f(1e9 * (1 + 1e-6)) - f(1e9 * (1 - 1e-6))) / (2e3)
     np.testing.assert_allclose(g, fd, rtol=1e-6)
 

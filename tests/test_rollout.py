@@ -108,11 +108,13 @@ def test_rollout_vmaps_over_payloads(plant0, pismc):
 
 
 def test_gradient_matches_central_differences(plant10):
-    """d(sum of RMS errors)/d(poles, gammas) through design + rollout, boundary layer."""
+    """d(sum of RMS errors)/d(poles, gammas) through design + rollout, boundary layer:
+    reverse mode through the sqrt(n)-checkpointed loop against central differences,
+    and forward mode (jvp, which the RK4 written out allows) against both."""
 
     def loss(poles, log_gammas):
         c = jh.PISMC.design(jh.default_plant(), REF, poles=poles, gammas=jnp.exp(log_gammas))
-        r = jh.simulate(plant10, c, REF, t_final=0.3)
+        r = jh.simulate(plant10, c, REF, t_final=0.3, checkpoint=True)
         return jnp.sum(r.summary.rms_error) * 1e4
 
     poles = jnp.array([[-80.0, -100.0, -120.0]] * 3)
@@ -129,6 +131,9 @@ def test_gradient_matches_central_differences(plant10):
         e = jnp.zeros(3).at[k].set(1e-4)
         fd = (f(poles, lg + e) - f(poles, lg - e)) / 2e-4
         np.testing.assert_allclose(gg[k], fd, rtol=1e-4)
+    vp, vgam = jnp.linspace(-1.0, 1.0, 9).reshape(3, 3), jnp.array([0.3, -1.0, 0.5])
+    _, directional = eqx.filter_jit(lambda p, g: jax.jvp(loss, (p, g), (vp, vgam)))(poles, lg)
+    np.testing.assert_allclose(directional, jnp.sum(gp * vp) + gg @ vgam, rtol=1e-8)
 
 
 def test_failed_runs_stop_and_say_why(pismc):
@@ -163,11 +168,15 @@ def test_hitting_condition_rate_matches_finite_differences(plant10, pismc):
     r = jh.simulate(plant10, pismc, REF, t_final=0.02, dt=dt, mode="continuous", rtol=1e-12, atol=1e-12)
     k = np.arange(20, 180, 20)
     fd = (r.sigma[k + 1] - r.sigma[k - 1]) / (2 * dt)
-    for kk, f in zip(k, fd):
-        xd, jd = pismc.desired(r.t[kk], REF)
+    @jax.jit
+    def rate_at(t, x, u):
+        xd, jd = pismc.desired(t, REF)
         xs = xd.reshape(3, 3)
         xd_dot = jnp.stack([xs[:, 1], xs[:, 2], jd], -1).reshape(-1)
-        rate = pismc.sigma_rate(r.x[kk], plant10.rhs(r.x[kk], r.u[kk]), xd, xd_dot)
+        return pismc.sigma_rate(x, plant10.rhs(x, u), xd, xd_dot)
+
+    for kk, f in zip(k, fd):
+        rate = rate_at(r.t[kk], r.x[kk], r.u[kk])
         np.testing.assert_allclose(rate, f, rtol=1e-3, atol=1e-3 * float(jnp.max(jnp.abs(f))))
     rep = design.hitting_report(plant10, pismc, REF, r)
     assert 0 <= float(rep.fraction_held) <= 1 and int(rep.n_samples) == len(r.t)

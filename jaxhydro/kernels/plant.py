@@ -1,0 +1,146 @@
+"""The integrated plant (16) on scalars: the fast right-hand side.
+
+`PlantKernel.build(plant)` folds everything constant out of the hot loop once
+per rollout: the arm's geometry (static, `ArmSpec`), the actuator
+coefficients of (4)-(10) premultiplied by Jm (per joint scalars), and the
+valve law's constant factor. `rhs` then costs one Newton-Euler recursion with
+its jvp (T and h of (15)), N folded passes for M, and an unrolled LDL^T solve
+of J_tot j = diag(Jm)(A_r X + b U + f T + nu) - Ng h, all on scalars (under
+vmap, (B,) arrays). It is held to `jaxhydro.plant.Plant.rhs` by the tests.
+
+State and input are tuples: x = (thm_1, thm_1', thm_1'', thm_2, ...), u = (U_1, ...).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from ..utils import where
+
+from . import arm as karm
+from . import scalar as s
+from . import symbolic
+
+
+@dataclasses.dataclass(frozen=True)
+class JointCoefficients:
+    """One actuator's constants (scalars), premultiplied by Jm where they enter (16).
+
+    ja: Jm (a1, a2, a3); jf: Jm f; jnu3, jnu2: Jm nu = jnu3 thm^3 + jnu2 thm^2 thm';
+    valve: Jm b / sqrt(Ps - P_L sgn U) = 4 beta_e Dm Cd w Kv / (Vt sqrt(rho));
+    pressure: P_L = (Jm thm'' + Bm thm' + G thm + G Gn thm^3 + n_g T) / Dm as
+    coefficients (p_dd, p_d, p_1, p_3, p_t).
+    """
+
+    jm: object
+    ng: object
+    ja: tuple
+    jf: object
+    jnu3: object
+    jnu2: object
+    valve: object
+    ps: object
+    pressure: tuple
+
+    @classmethod
+    def of(cls, act, i):
+        g = lambda name: getattr(act, name)[i]
+        k = 4 * g("beta_e") / g("Vt")
+        jm = g("Jm")
+        a = act.a[i]
+        inv_dm = 1.0 / g("Dm")
+        ggn = g("G") * g("Gn")
+        return cls(
+            jm=jm, ng=g("n_g"), ja=(jm * a[0], jm * a[1], jm * a[2]), jf=jm * act.f[i],
+            jnu3=-ggn * k * g("Kt"), jnu2=-3 * ggn,
+            valve=k * g("Dm") * g("Cd") * g("w") * g("Kv") / jnp.sqrt(g("rho")),
+            ps=g("Ps"),
+            pressure=(jm * inv_dm, g("Bm") * inv_dm, g("G") * inv_dm, ggn * inv_dm, g("n_g") * inv_dm),
+        )  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class PlantKernel:
+    """The scalars of one `jaxhydro.Plant` for the fast right-hand side."""
+
+    spec: karm.ArmSpec
+    arm: karm.ArmScalars
+    joints: tuple
+    u_max: object
+
+    @classmethod
+    def build(cls, plant, spec: karm.ArmSpec | None = None) -> "PlantKernel":
+        spec = spec or karm.ArmSpec.from_arm(plant.arm, plant.gravity)
+        n = spec.n_joints
+        return cls(
+            spec=spec,
+            arm=karm.ArmScalars.from_arm(spec, plant.arm, plant.gravity),
+            joints=tuple(JointCoefficients.of(plant.actuators, i) for i in range(n)),
+            u_max=plant.u_max,
+        )
+
+    @property
+    def n_joints(self):
+        return self.spec.n_joints
+
+    def split(self, x):
+        n = self.n_joints
+        return x[0::3], x[1::3], x[2::3]
+
+    def load_pressure(self, thm, thm_d, thm_dd, torque):
+        """P_L per joint (Pa) from the motor state and the link torque (MODEL.md 2)."""
+        out = []
+        for c, a, ad, add, t in zip(self.joints, thm, thm_d, thm_dd, torque):
+            pdd, pd, p1, p3, pt = c.pressure
+            out.append(pdd * add + pd * ad + p1 * a + p3 * a * a * a + pt * t)
+        return tuple(out)
+
+    def terms(self, x):
+        """What the right-hand side needs of the arm at state x: (T, h, M) of (1)
+        and (15) and the load pressure P_L, all independent of the input."""
+        thm, thm_d, thm_dd = self.split(x)
+        ng = [c.ng for c in self.joints]
+        q = tuple(n * a for n, a in zip(ng, thm))
+        qd = tuple(n * a for n, a in zip(ng, thm_d))
+        qdd = tuple(n * a for n, a in zip(ng, thm_dd))
+        closed_form = symbolic.load(self.spec)
+        if closed_form is not None:  # generated for this geometry (kernels.symbolic)
+            torque, h, m = closed_form(self.arm, q, qd, qdd)
+        else:
+            torque, h, m = karm.torque_terms(self.spec, self.arm, q, qd, qdd)
+        return torque, h, m, self.load_pressure(thm, thm_d, thm_dd, torque)
+
+    def xdot(self, x, u, terms):
+        """Xdot of (16) at state x under the applied input u (within the valve limit)."""
+        thm, thm_d, thm_dd = self.split(x)
+        torque, h, m, p_load = terms
+        rows = []
+        for i, c in enumerate(self.joints):
+            a, ad, add = thm[i], thm_d[i], thm_dd[i]
+            drop = c.ps - p_load[i] * jax.lax.sign(u[i])
+            open_ = drop > 0
+            root = where(open_, jnp.sqrt(where(open_, drop, jnp.ones_like(drop))), jnp.zeros_like(drop))
+            rows.append(
+                c.ja[0] * a + c.ja[1] * ad + c.ja[2] * add + c.jf * torque[i]
+                + a * a * (c.jnu3 * a + c.jnu2 * ad) - c.ng * h[i] + c.valve * root * u[i]
+            )  # fmt: skip
+        n = self.n_joints
+        j_tot = tuple(
+            tuple(
+                s.add(s.mul(self.joints[i].ng * self.joints[j].ng, m[i][j]), self.joints[i].jm if i == j else 0.0)
+                for j in range(n)
+            )
+            for i in range(n)
+        )
+        jerk = s.spd_solve(j_tot, rows)
+        out = []
+        for i in range(n):
+            out += [thm_d[i], thm_dd[i], jerk[i]]
+        return tuple(out)
+
+    def rhs(self, x, u):
+        """Xdot of (16) under the applied input u (already within the valve limit)."""
+        return self.xdot(x, u, self.terms(x))

@@ -1,0 +1,171 @@
+"""Arithmetic on scalars that folds constants: the language of the fast kernels.
+
+A *scalar* here is either a Python float (a constant known when the kernel is
+traced: a joint axis entry, a structural zero) or a JAX array of shape ()
+(a traced value: an angle, a mass). Under `jax.vmap` a traced scalar becomes a
+(B,) array, so code written on scalars has the batch as the only axis of every
+intermediate: no small minor axis, which is what XLA on a CPU wants.
+
+The helpers fold what is known: ``mul(0.0, x)`` is the constant 0.0 and emits
+no operation, ``mul(1.0, x)`` is x, ``add(0.0, x)`` is x. Vectors are tuples
+of 3 scalars; a rotation is a 3x3 tuple of scalars. Constant folding of the
+geometry (axes, fixed rotations, zero offsets) is what makes a generic
+Newton-Euler recursion as cheap as a hand-expanded closed form.
+"""
+
+from __future__ import annotations
+
+import numbers
+
+import jax.numpy as jnp
+
+_SNAP = 1e-15  # constants this close to 0 or +-1 are taken as exactly 0 or +-1
+
+
+def is_const(a) -> bool:
+    return isinstance(a, numbers.Real)
+
+
+def const(c: float) -> float:
+    """A Python float, with round-off around 0 and +-1 snapped (cos(pi/2) -> 0)."""
+    c = float(c)
+    for v in (0.0, 1.0, -1.0):
+        if abs(c - v) < _SNAP:
+            return v
+    return c
+
+
+def add(a, b):
+    if is_const(a) and is_const(b):
+        return a + b
+    if is_const(a) and a == 0:
+        return b
+    if is_const(b) and b == 0:
+        return a
+    return a + b
+
+
+def neg(a):
+    return -a
+
+
+def sub(a, b):
+    if is_const(b) and b == 0:
+        return a
+    if is_const(a) and a == 0:
+        return neg(b)
+    if not is_const(a) and a is b:
+        return 0.0
+    return a - b
+
+
+def mul(a, b):
+    if is_const(a) and is_const(b):
+        return a * b
+    if is_const(a):
+        a, b = b, a
+    if is_const(b):  # a traced
+        if b == 0:
+            return 0.0
+        if b == 1:
+            return a
+        if b == -1:
+            return -a
+    return a * b
+
+
+def total(*terms):
+    """Sum of scalars, constants folded."""
+    out = 0.0
+    for t in terms:
+        out = add(out, t)
+    return out
+
+
+def dot(a, b):
+    return total(*(mul(x, y) for x, y in zip(a, b)))
+
+
+def vadd(a, b):
+    return tuple(add(x, y) for x, y in zip(a, b))
+
+
+def vsub(a, b):
+    return tuple(sub(x, y) for x, y in zip(a, b))
+
+
+def vscale(s, a):
+    return tuple(mul(s, x) for x in a)
+
+
+def cross(a, b):
+    return (
+        sub(mul(a[1], b[2]), mul(a[2], b[1])),
+        sub(mul(a[2], b[0]), mul(a[0], b[2])),
+        sub(mul(a[0], b[1]), mul(a[1], b[0])),
+    )
+
+
+def matvec(m, v):
+    return tuple(dot(row, v) for row in m)
+
+
+def matTvec(m, v):
+    """m^T v."""
+    return tuple(total(*(mul(m[k][i], v[k]) for k in range(len(v)))) for i in range(len(m[0])))
+
+
+def zeros(n=3):
+    return (0.0,) * n
+
+
+def spd_solve(a, b):
+    """x with a x = b for a symmetric positive definite n x n `a` (tuples of
+    scalars), by an unrolled LDL^T factorisation: no square roots, one
+    reciprocal per pivot."""
+    n = len(b)
+    low = [[None] * n for _ in range(n)]
+    dinv = [None] * n
+    d = [None] * n
+    for j in range(n):
+        dj = a[j][j]
+        for k in range(j):
+            dj = sub(dj, mul(mul(low[j][k], low[j][k]), d[k]))
+        d[j] = dj
+        dinv[j] = 1.0 / dj
+        for i in range(j + 1, n):
+            s = a[i][j]
+            for k in range(j):
+                s = sub(s, mul(mul(low[i][k], low[j][k]), d[k]))
+            low[i][j] = mul(s, dinv[j])
+    y = [None] * n
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s = sub(s, mul(low[i][k], y[k]))
+        y[i] = s
+    x = [None] * n
+    for i in reversed(range(n)):
+        s = mul(y[i], dinv[i])
+        for k in range(i + 1, n):
+            s = sub(s, mul(low[k][i], x[k]))
+        x[i] = s
+    return tuple(x)
+
+
+
+def materialize(values):
+    """The traced scalars `values` (a tuple) computed here, once.
+
+    XLA on a CPU fuses cheap elementwise producers into every consumer, and
+    counts sin and cos as cheap: a cos shared by twenty expressions is computed
+    twenty times. Passing the values through one small matrix product (by the
+    identity) makes them the output of an unfusible operation, so they are
+    computed once and read from memory (under vmap: one (B, k) array in cache).
+    An optimization barrier would say the same, but XLA's CPU pipeline removes
+    barriers before fusion.
+    """
+    stacked = jnp.stack(values, axis=-1)
+    eye = jnp.eye(len(values), dtype=stacked.dtype)
+    out = stacked @ eye
+    return tuple(out[..., i] for i in range(len(values)))

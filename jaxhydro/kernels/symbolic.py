@@ -1,0 +1,162 @@
+"""Closed forms of an arm's dynamics (T, h and M of (1) and (15)), generated with sympy.
+
+The folded Newton-Euler recursion of `kernels.arm` serves any arm at once. For
+a geometry used often, a closed form is cheaper: `generate(spec)` runs the same
+recursion symbolically (the geometry as numbers; masses, lengths, centres of
+mass, inertias, payload and gravity as symbols, so they stay traced leaves),
+expands T = M q'' + C(q, q') + g into its kinematic monomials, simplifies
+each coefficient with trigonometric identities (M_12 = M_13 = 0 on the default
+arm comes out exactly), builds h = dT/dq q' + dT/dq' q'' by differentiation,
+eliminates common subexpressions and writes the result as a plain jnp module.
+
+`load(spec)` finds a closed form by the geometry's key: shipped with the
+package (`closed_forms/`, the default arm's) or generated before into the user
+cache (`$JAXHYDRO_CACHE`, default ~/.cache/jaxhydro). sympy is needed only to
+generate. The tests hold every closed form to the recursion at 1e-12.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import os
+import pathlib
+
+from . import arm as karm
+from . import scalar as s
+
+SHIPPED = pathlib.Path(__file__).parent / "closed_forms"
+_LOADED: dict = {}
+
+
+def spec_key(spec: karm.ArmSpec) -> str:
+    """A stable name for the geometry (and structural zeros) of an arm."""
+    return hashlib.sha256(repr(spec).encode()).hexdigest()[:16]
+
+
+def cache_dir() -> pathlib.Path:
+    root = os.environ.get("JAXHYDRO_CACHE") or pathlib.Path.home() / ".cache" / "jaxhydro"
+    return pathlib.Path(root) / "closed_forms"
+
+
+def _import(path: pathlib.Path):
+    spec = importlib.util.spec_from_file_location(f"jaxhydro_closed_form_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.torque_terms
+
+
+def load(spec: karm.ArmSpec):
+    """The closed form `torque_terms(p, q, qd, qdd) -> (T, h, M)` for this geometry, or None."""
+    key = spec_key(spec)
+    if key not in _LOADED:
+        _LOADED[key] = None
+        for folder in (SHIPPED, cache_dir()):
+            path = folder / f"arm_{key}.py"
+            if path.exists():
+                _LOADED[key] = _import(path)
+                break
+    return _LOADED[key]
+
+
+def _symbols(sp, spec: karm.ArmSpec):
+    """ArmScalars of sympy symbols (structural zeros stay 0.0) and the names used."""
+
+    def entries(name, flags):
+        if isinstance(flags, bool):
+            return sp.Symbol(name) if flags else 0.0
+        return tuple(entries(f"{name}_{i}", f) for i, f in enumerate(flags))
+
+    n = spec.n_joints
+    return karm.ArmScalars(
+        origin=entries("o", spec.flags("joint_origin")), com=entries("c", spec.flags("link_com")),
+        inertia=entries("I", spec.flags("link_inertia")), mass=tuple(sp.Symbol(f"m_{i}") for i in range(n)),
+        tool=entries("t", spec.flags("tool")), payload=sp.Symbol("xi"), gravity=entries("g", spec.flags("gravity")),
+    )  # fmt: skip
+
+
+_FIELDS = {"o": "origin", "c": "com", "I": "inertia", "m": "mass", "t": "tool", "g": "gravity"}
+
+
+def _accessor(name: str) -> str:
+    """'o_2_0' -> 'p.origin[2][0]'; 'xi' -> 'p.payload'."""
+    if name == "xi":
+        return "p.payload"
+    head, *idx = name.split("_")
+    return f"p.{_FIELDS[head]}" + "".join(f"[{i}]" for i in idx)
+
+
+def source(spec: karm.ArmSpec) -> str:
+    """The closed form's module source (needs sympy)."""
+    import sympy as sp
+    from sympy.printing.numpy import JaxPrinter
+
+    n = spec.n_joints
+    p = _symbols(sp, spec)
+    q, qd, qdd = (sp.symbols(f"{v}0:{n}") for v in ("q", "qd", "qdd"))
+    rot = karm.rotations(spec, [sp.cos(a) for a in q], [sp.sin(a) for a in q])
+    torque = karm.inverse_dynamics(spec, p, rot, qd, qdd, tuple(s.neg(g) for g in p.gravity))
+    kin = list(qd) + list(qdd)
+    simple = []
+    for t in torque:
+        poly = sp.Poly(sp.expand(t), *kin)
+        terms = [sp.trigsimp(sp.factor_terms(c)) * sp.prod([v**e for v, e in zip(kin, mon)]) for mon, c in poly.terms()]
+        simple.append(sp.Add(*terms))
+    mass = [[sp.diff(simple[i], qdd[j]) for j in range(i + 1)] for i in range(n)]
+    rate = [sum(sp.diff(simple[i], q[k]) * qd[k] + sp.diff(simple[i], qd[k]) * qdd[k] for k in range(n)) for i in range(n)]
+    outputs = simple + rate + [m for row in mass for m in row]
+    # every sine and cosine (of a joint angle or a sum of them) is computed once, up front
+    trig = sorted({f for e in outputs for f in e.atoms(sp.sin, sp.cos)}, key=sp.default_sort_key)
+    trig_symbols = sp.symbols(f"w0:{len(trig)}")
+    outputs = [e.xreplace(dict(zip(trig, trig_symbols))) for e in outputs]
+    temps, reduced = sp.cse(outputs, symbols=sp.numbered_symbols("z"))
+    used = sorted({str(v) for e in outputs for v in e.free_symbols} - {str(v) for v in (*q, *qd, *qdd, *trig_symbols)})
+    pr = JaxPrinter()
+    lines = [
+        f'"""T, h and M of an arm (geometry key {spec_key(spec)}), generated by jaxhydro.kernels.symbolic."""',
+        "",
+        "import jax.numpy",
+        "",
+        "from jaxhydro.kernels.scalar import materialize",
+        "",
+        "",
+        "def torque_terms(p, q, qd, qdd):",
+        f"    ({', '.join(map(str, q))},) = q",
+        f"    ({', '.join(map(str, qd))},) = qd",
+        f"    ({', '.join(map(str, qdd))},) = qdd",
+    ]
+    lines += [f"    {name} = {_accessor(name)}" for name in used]
+    if trig:
+        lines.append(f"    ({', '.join(map(str, trig_symbols))},) = materialize(({', '.join(pr.doprint(f) for f in trig)},))")
+    lines += [f"    {z} = {pr.doprint(e)}" for z, e in temps]
+    out = [pr.doprint(e) for e in reduced]
+    t, h, m = out[:n], out[n : 2 * n], out[2 * n :]
+    lower, k = [], 0
+    for i in range(n):
+        lower.append(m[k : k + i + 1])
+        k += i + 1
+    full = [[lower[i][j] if j <= i else lower[j][i] for j in range(n)] for i in range(n)]
+    lines.append(f"    torque = ({', '.join(t)},)")
+    lines.append(f"    rate = ({', '.join(h)},)")
+    lines.append("    mass = (" + ", ".join("(" + ", ".join(r) + ",)" for r in full) + ",)")
+    lines.append("    return torque, rate, mass")
+    return "\n".join(lines) + "\n"
+
+
+def generate(spec: karm.ArmSpec, folder: pathlib.Path | None = None) -> pathlib.Path:
+    """Generate the closed form for `spec` into `folder` (default: the user cache) and load it."""
+    folder = pathlib.Path(folder) if folder is not None else cache_dir()
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"arm_{spec_key(spec)}.py"
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(source(spec))
+    tmp.replace(path)
+    _LOADED[spec_key(spec)] = _import(path)
+    return path
+
+
+if __name__ == "__main__":  # regenerate the shipped closed form of the default arm
+    from ..plant import default_plant
+
+    plant = default_plant()
+    print(generate(karm.ArmSpec.from_arm(plant.arm, plant.gravity), SHIPPED))

@@ -1,0 +1,263 @@
+"""Closed-loop rollout: plant + controller + reference -> `SimResult`.
+
+Two modes:
+
+* ``"sampled"`` (default): the loop a real controller runs. The control is
+  computed every `dt` seconds and held (zero-order hold) while the plant is
+  integrated over the period by `substeps` classic RK4 steps, all inside
+  `lax.scan`.
+* ``"continuous"``: the control law evaluated continuously and the controller's
+  integral state integrated with the plant by an adaptive diffrax solver
+  (Tsit5); meant for smooth switching functions, to check the sampled loop.
+
+Two implementations of the sampled loop give the same trajectories (the tests
+hold them together to 1e-12):
+
+* `fast` (used whenever it can be): the plant as a scalar kernel with the
+  arm's geometry folded in (`jaxhydro.kernels`), the batch the minor axis
+  under vmap, RK4 by hand;
+* `reference`: the array implementation (`jaxhydro.plant.Plant.rhs`, the RK4
+  of diffrax); it serves every `AbstractPlant` (e.g. `LinearPlant`), any diffrax
+  solver, and arms whose geometry is traced.
+
+The rollout is a pure function of pytrees: it jit-compiles, vmaps over plants
+(payloads, parameters) and controllers, and differentiates end to end.
+
+A run that goes wrong stops being integrated: from the first sample where the
+state is non-finite, the tracking error exceeds `max_error`, or |P_L| exceeds
+the supply pressure, the state is frozen and `status` says why (`Status`);
+`t_stop` is the time of that first failing sample (t_final for a run that
+finished). Arrays therefore stay finite.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..controller import AbstractController
+from ..kernels.arm import ArmSpec, UnsupportedArm
+from ..plant import AbstractPlant, Plant
+from .fast import simulate_fast
+from .reference import RK4, simulate_reference
+from .results import SimResult, Status, Summary
+
+__all__ = ["RK4", "SimResult", "Status", "Summary", "simulate", "simulate_batch"]
+
+KERNELS = ("auto", "fast", "reference")
+
+
+@dataclasses.dataclass(frozen=True)
+class RolloutConfig:
+    """The static (compile-time) settings of a rollout."""
+
+    n_steps: int
+    dt: float
+    substeps: int
+    mode: str
+    save_every: int
+    solver: diffrax.AbstractSolver
+    rtol: float
+    atol: float
+    checkpoint: bool
+    max_solver_steps: int
+
+
+def _seconds(name, v) -> float:
+    """A concrete positive number of seconds (Python number, or a 0-d array)."""
+    if isinstance(v, jax.core.Tracer):
+        raise TypeError(f"{name} sets the number of steps, so it must be concrete, not traced (got {v!r})")
+    try:
+        arr = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.shape != () or not np.isfinite(arr) or not arr > 0:
+        raise ValueError(f"{name} must be a positive finite number of seconds (a scalar), got {v!r}")
+    return float(arr)
+
+
+def _check_config(t_final, dt, substeps, mode, save_every, max_error):
+    t_final, dt = _seconds("t_final", t_final), _seconds("dt", dt)
+    if t_final < dt:
+        raise ValueError(f"t_final ({t_final} s) must be at least dt ({dt} s)")
+    n_steps = int(round(t_final / dt))
+    if abs(n_steps * dt - t_final) > 1e-9 * max(1.0, t_final):
+        raise ValueError(f"t_final ({t_final} s) must be a whole number of control periods dt ({dt} s)")
+    if not isinstance(substeps, (int, np.integer)) or substeps < 1:
+        raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
+    if mode not in ("sampled", "continuous"):
+        raise ValueError(f"mode must be 'sampled' or 'continuous', got {mode!r}")
+    if not isinstance(save_every, (int, np.integer)) or save_every < 1 or n_steps % save_every:
+        raise ValueError(
+            f"save_every must be an integer >= 1 that divides the {n_steps} steps, got {save_every!r}"
+        )
+    if not max_error > 0:
+        raise ValueError(f"max_error must be > 0 rad, got {max_error!r}")
+    return n_steps, t_final, dt
+
+
+def _check_arguments(plant, controller, reference):
+    for name, value, kind in (("plant", plant, AbstractPlant), ("controller", controller, AbstractController)):
+        if not isinstance(value, kind):
+            raise TypeError(
+                f"simulate(plant, controller, reference, ...): {name} must be a jaxhydro.{kind.__name__}, "
+                f"got {type(value).__name__}"
+            )
+    if not (callable(reference) and hasattr(reference, "motor_state") and hasattr(reference, "n_joints")):
+        raise TypeError(
+            "simulate(plant, controller, reference, ...): reference must be a reference motion "
+            f"(e.g. jaxhydro.CycloidalReference), got {type(reference).__name__}"
+        )
+
+
+def _fast_spec(plant, mode, solver, kernel):
+    """The ArmSpec for the fast kernel, or None for the reference path (with the reason)."""
+    if kernel == "reference":
+        return None
+    why = None
+    if mode != "sampled":
+        why = f"mode={mode!r} (the fast kernel runs the sampled loop)"
+    elif not isinstance(plant, Plant):
+        why = f"the plant is a {type(plant).__name__}, not a hydraulic jaxhydro.Plant"
+    elif solver is not None and not isinstance(solver, RK4):
+        why = f"solver={type(solver).__name__} (the fast kernel integrates with RK4)"
+    else:
+        try:
+            return ArmSpec.from_arm(plant.arm, plant.gravity)
+        except UnsupportedArm as exc:
+            why = str(exc)
+            if kernel == "auto":
+                warnings.warn(f"jaxhydro.simulate: using the reference rollout: {why}", stacklevel=3)
+    if kernel == "fast":
+        raise ValueError(f"kernel='fast' cannot run this rollout: {why}")
+    return None
+
+
+def simulate(
+    plant: AbstractPlant,
+    controller: AbstractController,
+    reference,
+    t_final: float = 3.0,
+    dt: float = 1e-3,
+    *,
+    substeps: int = 1,
+    mode: str = "sampled",
+    x0=None,
+    save_every: int = 1,
+    solver: diffrax.AbstractSolver | None = None,
+    rtol: float = 1e-9,
+    atol: float = 1e-9,
+    max_error: float = float(np.pi),
+    checkpoint: bool = False,
+    max_solver_steps: int = 1_000_000,
+    kernel: str = "auto",
+) -> SimResult:
+    """Run the closed loop from t = 0 to t_final (s), control period dt (s).
+
+    x0 defaults to the reference's initial state Xd(0) (a start on the
+    reference). In "continuous" mode `solver` defaults to Tsit5 with a PID
+    step-size controller (rtol, atol) that steps onto the reference's
+    breakpoints; samples are still reported every dt. `checkpoint=True`
+    rematerialises the loop in the backward pass (about sqrt(n) segments on the
+    fast kernel: reverse-mode memory sublinear in the horizon). `kernel`:
+    "auto" (the fast kernel where it applies, else the reference
+    implementation), "fast" (raise if it does not apply) or "reference".
+    Every setting is checked before anything is traced; bad values raise
+    ValueError (TypeError for arguments of the wrong kind).
+    """
+    cfg, spec, x0, max_error = _prepare(
+        plant, controller, reference, t_final, dt, substeps=substeps, mode=mode, x0=x0, save_every=save_every,
+        solver=solver, rtol=rtol, atol=atol, max_error=max_error, checkpoint=checkpoint,
+        max_solver_steps=max_solver_steps, kernel=kernel,
+    )  # fmt: skip
+    if spec is not None:
+        return simulate_fast(plant, controller, reference, x0, max_error, cfg, spec)
+    return simulate_reference(plant, controller, reference, x0, max_error, cfg)
+
+
+def _prepare(plant, controller, reference, t_final, dt, *, substeps=1, mode="sampled", x0=None, save_every=1,
+             solver=None, rtol=1e-9, atol=1e-9, max_error=float(np.pi), checkpoint=False,
+             max_solver_steps=1_000_000, kernel="auto", spec=None):  # fmt: skip
+    """Check every setting (before anything is traced); return (cfg, spec or None, x0, max_error)."""
+    _check_arguments(plant, controller, reference)
+    n_steps, t_final, dt = _check_config(t_final, dt, substeps, mode, save_every, max_error)
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
+    n = plant.n_joints
+    if reference.n_joints != n:
+        raise ValueError(f"reference has {reference.n_joints} joints, the plant {n}")
+    if spec is None:
+        spec = _fast_spec(plant, mode, solver, kernel)
+    if solver is None:
+        solver = RK4() if mode == "sampled" else diffrax.Tsit5()
+    cfg = RolloutConfig(
+        n_steps=n_steps, dt=dt, substeps=int(substeps), mode=mode,
+        save_every=int(save_every), solver=solver, rtol=float(rtol), atol=float(atol),
+        checkpoint=bool(checkpoint), max_solver_steps=int(max_solver_steps),
+    )  # fmt: skip
+    if x0 is None:
+        x0 = reference.motor_state(jnp.zeros((), dtype=controller.n_g.dtype), controller.n_g)[0]
+    x0 = jnp.asarray(x0)
+    if x0.shape != (3 * n,):
+        raise ValueError(f"x0 must have shape ({3 * n},), got {x0.shape}")
+    return cfg, spec, x0, jnp.asarray(max_error, x0.dtype)
+
+
+_GEOMETRY = (lambda p: p.arm.joint_axis, lambda p: p.arm.joint_rotation)
+
+
+def _batch_size(plants) -> int:
+    sizes = {np.shape(leaf)[0] for leaf in jax.tree_util.tree_leaves(plants) if np.ndim(leaf) > 0}
+    sizes |= {np.shape(plants.u_max)[0]} if np.ndim(plants.u_max) else set()
+    if len(sizes) != 1:
+        raise ValueError(f"plants must carry one leading batch axis on every leaf, got leading sizes {sorted(sizes)}")
+    return sizes.pop()
+
+
+def simulate_batch(plants: Plant, controller, reference, t_final: float = 3.0, dt: float = 1e-3, *, mesh=None, **kw):
+    """`simulate` for a batch of plants, sharded over all local devices.
+
+    plants: a `Plant` with a leading batch axis (B) on every leaf, e.g.
+    ``jax.vmap(lambda xi: jh.default_plant(payload=xi))(payloads)``. The arm's
+    geometry (joint axes and fixed rotations) must be the same for every
+    sample, so that the fast kernel applies. The batch is split over the
+    devices of `mesh` (default: a 1-D mesh over `jax.devices()`, axis 'batch';
+    padded to a multiple of the device count). Returns what
+    ``jax.vmap(lambda p: simulate(p, ...))(plants)`` returns: a `SimResult`
+    with a leading batch axis. Other keyword arguments as in `simulate`.
+    """
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    if not isinstance(plants, Plant):
+        raise TypeError(f"simulate_batch: plants must be a batched jaxhydro.Plant, got {type(plants).__name__}")
+    b = _batch_size(plants)
+    for get in _GEOMETRY:
+        geo = np.asarray(get(plants))
+        if not np.all(geo == geo[:1]):
+            raise ValueError("simulate_batch: joint_axis and joint_rotation must be the same for every sample")
+    first = jax.tree_util.tree_map(lambda a: a[0], plants)
+    cfg, spec, x0, max_error = _prepare(first, controller, reference, t_final, dt, **kw)
+    if spec is not None:  # structural zeros: those of every sample
+        spec = ArmSpec.from_arm(plants.arm, plants.gravity, batched=True)
+    mesh = mesh or Mesh(np.array(jax.devices()), ("batch",))
+    pad = (-b) % mesh.devices.size
+    if pad:
+        plants = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, 0)]), plants)
+    plants = jax.device_put(plants, NamedSharding(mesh, PartitionSpec("batch")))
+    out = _batched_rollout(plants, controller, reference, x0, max_error, cfg, spec)
+    return jax.tree_util.tree_map(lambda a: a[:b], out) if pad else out
+
+
+@eqx.filter_jit
+def _batched_rollout(plants, controller, reference, x0, max_error, cfg, spec):
+    if spec is None:
+        run = lambda p: simulate_reference(p, controller, reference, x0, max_error, cfg)
+    else:
+        run = lambda p: simulate_fast(p, controller, reference, x0, max_error, cfg, spec)
+    return jax.vmap(run)(plants)

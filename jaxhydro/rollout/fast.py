@@ -1,0 +1,151 @@
+"""The fast sampled loop: the plant kernel on scalars, classic RK4 by hand, in `lax.scan`.
+
+The same loop as `reference.simulate_reference` (control every dt, zero-order
+hold, RK4 over the period), written for XLA on a CPU:
+
+* the state is a tuple of 3N scalars, so under `jax.vmap` every intermediate of
+  the plant is a (B,) array: the batch is the only (and minor) axis;
+* everything constant is folded out of the loop: the arm's geometry, the
+  actuator coefficients (`kernels.plant.PlantKernel`), and the reference,
+  tabulated for the whole horizon before the scan;
+* the arm's dynamics are evaluated once per RK4 stage; the load pressure of a
+  sample is that of the first stage;
+* RK4 is written out (no solver loop), so forward-mode autodiff works through
+  a rollout, and `checkpoint=True` splits each run of steps into about sqrt(n)
+  rematerialised segments: reverse-mode memory grows like sqrt(horizon).
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from ..kernels.plant import PlantKernel
+from ..plant import saturate
+from ..utils import where
+from .results import Acc, SimResult, Status, bookkeep, sample_check
+
+_map = jax.tree_util.tree_map
+
+
+_RK4_NODES = (0.5, 0.5, 1.0)  # stages 2-4 start at x + node * h * k_previous
+_RK4_WEIGHTS = (1 / 6, 1 / 3, 1 / 3, 1 / 6)
+
+
+def rk4_period(kern: PlantKernel, x, u, h, first_terms):
+    """One classic RK4 step of length h under the held input u; the first stage
+    reuses `first_terms` (= kern.terms(x), computed for the sample anyway).
+
+    Stages 2-4 run as a loop of three: XLA compiles the right-hand side once
+    (its fusion would otherwise duplicate work across unrolled stages, and the
+    compile time triples), at no cost in speed."""
+    k1 = kern.xdot(x, u, first_terms)
+    dtype = jnp.result_type(h, x[0])
+    nodes, weights = jnp.asarray(_RK4_NODES, dtype), jnp.asarray(_RK4_WEIGHTS[1:], dtype)
+
+    def stage(i, carry):
+        k, total = carry
+        k = kern.rhs(tuple(a + nodes[i] * h * b for a, b in zip(x, k)), u)
+        return k, tuple(t + weights[i] * b for t, b in zip(total, k))
+
+    _, total = jax.lax.fori_loop(0, 3, stage, (k1, tuple(_RK4_WEIGHTS[0] * b for b in k1)))
+    return tuple(a + h * t for a, t in zip(x, total))
+
+
+def _segment_length(count: int) -> int:
+    """A divisor of count near sqrt(count) (count itself when there is none close)."""
+    root = math.sqrt(count)
+    for d in sorted(range(1, count + 1), key=lambda d: abs(d - root)):
+        if count % d == 0 and root / 2 <= d <= 2 * root:
+            return d
+    return count
+
+
+def _run(step, carry, k_start, count: int, checkpoint: bool):
+    """`count` steps from index k_start (the step is traced once). With
+    `checkpoint`, as about sqrt(count) rematerialised segments of about
+    sqrt(count) steps: reverse mode stores O(sqrt(count)) states."""
+    ks = k_start + jnp.arange(count)
+    length = _segment_length(count) if checkpoint else count
+    if length == count:
+        return jax.lax.scan(step, carry, ks)[0]
+
+    @jax.checkpoint
+    def segment(c, k_seg):
+        return jax.lax.scan(step, c, k_seg)[0], None
+
+    return jax.lax.scan(segment, carry, ks.reshape(count // length, length))[0]
+
+
+@eqx.filter_jit
+def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> SimResult:
+    """The sampled rollout of `jaxhydro.simulate` on the kernel (`spec`: the arm's `ArmSpec`)."""
+    dtype = x0.dtype
+    kern = PlantKernel.build(plant, spec)
+    n = kern.n_joints
+    dt = jnp.asarray(cfg.dt, dtype)
+    h = dt / cfg.substeps
+    ts = jnp.arange(cfg.n_steps + 1) * dt
+    xd_tab, jd_tab = jax.vmap(lambda t: controller.desired(t, reference))(ts)
+    qref_tab = jax.vmap(lambda t: reference(t)[0])(ts)
+    ng = tuple(c.ng for c in kern.joints)
+    p_supply = tuple(c.ps for c in kern.joints)
+    u_max = kern.u_max
+
+    def observe(k, x, cstate, status, t_stop, acc):
+        """Sample k: control, checks, statistics; also the arm terms at x for RK4."""
+        t = k * dt
+        terms = kern.terms(x)
+        p_l = terms[3]
+        u_cmd, info, cstate_new = controller.step_desired(cstate, t, jnp.stack(x), xd_tab[k], jd_tab[k])
+        u_cmd = tuple(u_cmd[i] for i in range(n))
+        u = tuple(saturate(v, u_max) for v in u_cmd)
+        q = tuple(g * a for g, a in zip(ng, x[0::3]))
+        q_ref = tuple(qref_tab[k, i] for i in range(n))
+        err = tuple(a - b for a, b in zip(q, q_ref))
+        code = sample_check(x, err, p_l, p_supply, max_error)
+        alive, status, t_stop, acc = bookkeep(code, t, status, t_stop, acc, err, u_cmd, p_l, u_max)
+        record = (t, x, q, q_ref, u, info.sigma, p_l)
+        return record, alive, terms, u, cstate_new, status, t_stop, acc
+
+    def period(x, u, terms):
+        x = rk4_period(kern, x, u, h, terms)
+        if cfg.substeps > 1:
+            x = jax.lax.fori_loop(1, cfg.substeps, lambda _, y: rk4_period(kern, y, u, h, kern.terms(y)), x)
+        return x
+
+    def step(carry, k):
+        """Sample k and the period after it; the sample's record is kept when k
+        starts a block of save_every periods."""
+        x, cstate, status, t_stop, acc, saved = carry
+        record, alive, terms, u, cstate_new, status, t_stop, acc = observe(k, x, cstate, status, t_stop, acc)
+        x_next = period(x, u, terms)
+        keep = lambda new, old: where(alive, new, old)  # freeze a failed run
+        starts = jax.lax.rem(k, cfg.save_every) == 0
+        saved = _map(lambda r, old: where(starts, r, old), record, saved)
+        return (_map(keep, x_next, x), _map(keep, cstate_new, cstate), status, t_stop, acc, saved), None
+
+    def block(carry, k0):
+        carry = _run(step, carry, k0, cfg.save_every, cfg.checkpoint)
+        return carry, carry[-1]
+
+    x = tuple(x0[i] for i in range(3 * n))
+    cstate = controller.init(jnp.zeros((), dtype), x0, reference)
+    t_final = cfg.n_steps * dt
+    carry = (x, cstate, jnp.asarray(Status.FINISHED), t_final, Acc.zeros(tuple(x[0::3])))
+    z = jnp.zeros((), dtype)
+    blank = (z, (z,) * (3 * n), (z,) * n, (z,) * n, (z,) * n, jnp.zeros(n, dtype), (z,) * n)  # a record
+    carry, records = jax.lax.scan(block, carry + (blank,), jnp.arange(cfg.n_steps // cfg.save_every) * cfg.save_every)
+    x, cstate, status, t_stop, acc, _ = carry
+    final, _, _, _, _, status, t_stop, acc = observe(cfg.n_steps, x, cstate, status, t_stop, acc)
+    join = lambda a, b: jnp.concatenate([a, jnp.asarray(b)[None]])
+    t, xs, q, q_ref, u, sigma, p_l = (
+        jnp.stack(_map(join, a, b), -1) if isinstance(a, tuple) else join(a, b) for a, b in zip(records, final)
+    )
+    return SimResult(
+        t=t, x=xs, q=q, q_ref=q_ref, u=u, sigma=sigma, load_pressure=p_l,
+        status=status, t_stop=t_stop, summary=acc.summary(),
+    )  # fmt: skip

@@ -1,0 +1,161 @@
+"""The reference implementation of the rollout: arrays, `Plant.rhs` and diffrax.
+
+`simulate_reference` runs the sampled loop (a diffrax solver, RK4 by default,
+over each control period) for any `AbstractPlant`, and the continuous-time
+loop (adaptive Tsit5). `jaxhydro.simulate` is the entry point; the fast
+kernel (`fast.py`) is tested against this.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import ClassVar
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+from ..controller import AbstractController
+from ..plant import AbstractPlant, saturate
+from .results import Acc, SimResult, Status, bookkeep, sample_check
+
+
+class RK4(diffrax.AbstractERK):
+    """The classic fourth-order Runge-Kutta method as a diffrax solver (fixed steps:
+    no error estimate).
+
+    Like every diffrax Runge-Kutta solver it runs its stages in a checkpointed
+    loop: reverse-mode gradients work, forward mode (jax.jvp) through a rollout
+    does not. (A hand-unrolled RK4 was tried: 2x the compile time, no faster.)
+    """
+
+    tableau: ClassVar[diffrax.ButcherTableau] = diffrax.ButcherTableau(
+        c=np.array([0.5, 0.5, 1.0]),
+        b_sol=np.array([1 / 6, 1 / 3, 1 / 3, 1 / 6]),
+        b_error=np.zeros(4),
+        a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])),
+    )
+    interpolation_cls: ClassVar = diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
+
+    def order(self, terms):
+        return 4
+
+
+def _integrate_period(plant, solver, x, u, t0, dt, substeps):
+    """x(t0 + dt) under the held input u: `substeps` fixed solver steps."""
+    term = diffrax.ODETerm(lambda t, y, args: plant.rhs(y, args))
+    h = dt / substeps
+
+    def one(i, carry):
+        y, state = carry
+        ta = t0 + i * h
+        y, _, _, state, _ = solver.step(term, ta, ta + h, y, u, state, made_jump=False)
+        return y, state
+
+    carry = (x, solver.init(term, t0, t0 + h, x, u))
+    if substeps == 1:  # no loop: lets XLA fuse the step into the control period
+        return one(0, carry)[0]
+    return jax.lax.fori_loop(0, substeps, one, carry)[0]
+
+
+@eqx.filter_jit
+def simulate_reference(plant, controller, reference, x0, max_error, cfg) -> SimResult:
+    if cfg.mode == "continuous":
+        return _simulate_continuous(plant, controller, reference, x0, max_error, cfg)
+    dtype = x0.dtype
+    dt = jnp.asarray(cfg.dt, dtype)
+
+    def observe(t, x, cstate, status, t_stop, acc):
+        """The sample at time t: control, checks, statistics. Returns the sample's
+        record, whether the run is still alive, and the updated bookkeeping."""
+        u_cmd, info, cstate_new = controller.step(cstate, t, x, reference)
+        u = saturate(u_cmd, plant.input_limit)
+        q, q_ref, p_l = plant.joint_angles(x), reference(t)[0], plant.load_pressure(x)
+        code = sample_check(x, q - q_ref, p_l, plant.supply_pressure, max_error)
+        alive, status, t_stop, acc = bookkeep(code, t, status, t_stop, acc, q - q_ref, u_cmd, p_l, plant.input_limit)
+        return (t, x, q, q_ref, u, info.sigma, p_l), alive, cstate_new, status, t_stop, acc
+
+    def sample(carry, k):
+        """Sample k, then the plant over one period under the held input."""
+        x, cstate, status, t_stop, acc = carry
+        t = k * dt
+        record, alive, cstate_new, status, t_stop, acc = observe(t, x, cstate, status, t_stop, acc)
+        x_next = _integrate_period(plant, cfg.solver, x, record[4], t, dt, cfg.substeps)
+        keep = lambda new, old: jnp.where(alive, new, old)  # freeze a failed run
+        carry = (keep(x_next, x), jax.tree_util.tree_map(keep, cstate_new, cstate), status, t_stop, acc)
+        return carry, record
+
+    if cfg.checkpoint:
+        sample = jax.checkpoint(sample)
+
+    def block(carry, k0):
+        carry, records = jax.lax.scan(sample, carry, k0 + jnp.arange(cfg.save_every))
+        return carry, jax.tree_util.tree_map(lambda a: a[0], records)
+
+    cstate = controller.init(jnp.zeros((), dtype), x0, reference)
+    t_final = cfg.n_steps * dt
+    carry = (x0, cstate, jnp.asarray(Status.FINISHED), t_final, Acc.zeros(jnp.zeros(plant.n_joints, dtype)))
+    n_blocks = cfg.n_steps // cfg.save_every
+    carry, records = jax.lax.scan(block, carry, jnp.arange(n_blocks) * cfg.save_every)
+    # the final sample at t_final: the state reached and the control it would command
+    x, cstate, status, t_stop, acc = carry
+    final, _, _, status, t_stop, acc = observe(t_final, x, cstate, status, t_stop, acc)
+    ts, xs, qs, qrefs, us, sigmas, pls = (jnp.concatenate([a, b[None]]) for a, b in zip(records, final))
+    return SimResult(
+        t=ts, x=xs, q=qs, q_ref=qrefs, u=us, sigma=sigmas, load_pressure=pls,
+        status=status, t_stop=t_stop, summary=acc.summary(),
+    )  # fmt: skip
+
+
+def _simulate_continuous(plant, controller, reference, x0, max_error, cfg) -> SimResult:
+    dtype = x0.dtype
+    n = plant.n_joints
+
+    def control(t, x, xi):
+        xd, jd = controller.desired(t, reference)
+        return controller.law(x, xd, jd, xi)
+
+    def rhs(t, y, args):
+        x, xi = y
+        xd, jd = controller.desired(t, reference)
+        u, _ = controller.law(x, xd, jd, xi)
+        return plant.rhs(x, u), controller.integrand(x, xd)
+
+    xd0, _ = controller.desired(jnp.zeros((), dtype), reference)
+    y0 = (x0, jnp.zeros_like(controller.integrand(x0, xd0)))
+    ts = jnp.arange(cfg.n_steps + 1, dtype=dtype) * cfg.dt
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(rhs), cfg.solver, ts[0], ts[-1], cfg.dt / 4, y0,
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=diffrax.PIDController(
+            rtol=cfg.rtol, atol=cfg.atol, jump_ts=reference.breakpoints
+        ),
+        max_steps=cfg.max_solver_steps, throw=False,
+    )  # fmt: skip
+    xs, xis = sol.ys
+    u_cmd, info = jax.vmap(control)(ts, xs, xis)
+    q = jax.vmap(plant.joint_angles)(xs)
+    q_ref = jax.vmap(lambda t: reference(t)[0])(ts)
+    p_l = jax.vmap(plant.load_pressure)(xs)
+    codes = jax.vmap(lambda x, e, p: sample_check(x, e, p, plant.supply_pressure, max_error))(xs, q - q_ref, p_l)
+    codes = jnp.where(sol.result == diffrax.RESULTS.successful, codes, Status.SOLVER_FAILED)
+    bad = codes != Status.FINISHED
+    first = jnp.argmax(bad)
+    status = jnp.where(jnp.any(bad), codes[first], Status.FINISHED)
+    t_stop = jnp.where(jnp.any(bad), ts[first], ts[-1])
+    alive = ~bad & (jnp.arange(len(ts)) < jnp.where(jnp.any(bad), first, len(ts)))
+    # freeze after a failure, as the sampled mode does
+    hold = lambda a: jnp.where(alive.reshape((-1,) + (1,) * (a.ndim - 1)), a, a[jnp.maximum(first - 1, 0)])
+    xs, q, u_cmd, sigma, p_l = hold(xs), hold(q), hold(u_cmd), hold(info.sigma), hold(p_l)
+    acc = Acc.zeros(jnp.zeros(n, dtype))
+    acc = jax.lax.fori_loop(  # the same statistics over the samples
+        0, len(ts), lambda i, a: a.update(alive[i], q[i] - q_ref[i], u_cmd[i], p_l[i], plant.input_limit), acc
+    )
+    u = saturate(u_cmd, plant.input_limit)
+    return SimResult(
+        t=ts, x=xs, q=q, q_ref=q_ref, u=u, sigma=sigma, load_pressure=p_l,
+        status=status, t_stop=t_stop, summary=acc.summary(),
+    )  # fmt: skip

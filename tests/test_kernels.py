@@ -1,0 +1,205 @@
+"""The fast kernel (jaxhydro.kernels, rollout/fast.py) against the reference
+implementation it stands beside: the same dynamics to 1e-12 on the default arm,
+a user-defined planar arm and a 6-joint arm with skew axes, the same closed
+loop, and the fallback when the geometry is traced."""
+
+import warnings
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxhydro as jh
+from jaxhydro import arm as arm_lib
+from jaxhydro.kernels import arm as karm
+from jaxhydro.kernels import symbolic
+from jaxhydro.kernels.plant import PlantKernel
+
+REF = jh.CycloidalReference(q_start=[-0.8, -1.5, -0.5], q_goal=[1.0, 0.2, 1.2], duration=2.0)
+
+
+def planar_arm():
+    y = [0.0, 1.0, 0.0]
+    return jh.Arm(
+        joint_origin=[[0, 0, 0], [0.7, 0, 0]], joint_rotation=[np.eye(3)] * 2, joint_axis=[y, y],
+        link_mass=[3.0, 2.0], link_com=[[0.35, 0, 0], [0.25, 0, 0]],
+        link_inertia=[np.diag([0, 0.1, 0.1]), np.diag([0, 0.05, 0.05])], tool=[0.5, 0, 0], payload=1.5,
+    )  # fmt: skip
+
+
+def _rot(axis, angle):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+def skew_arm(n=6, seed=3):
+    """n joints, axes not parallel, fixed rotations, full inertia tensors, offsets in every direction."""
+    rng = np.random.default_rng(seed)
+    axes = rng.normal(size=(n, 3))
+    axes[0] = [0, 0, 1]
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    inertia = []
+    for _ in range(n):
+        a = rng.normal(size=(3, 3)) * 0.1
+        inertia.append(a @ a.T + 0.01 * np.eye(3))
+    return jh.Arm(
+        joint_origin=rng.uniform(-0.3, 0.3, (n, 3)),
+        joint_rotation=[_rot(rng.normal(size=3), rng.uniform(-1, 1)) for _ in range(n)],
+        joint_axis=axes, link_mass=rng.uniform(0.5, 5, n), link_com=rng.uniform(-0.2, 0.2, (n, 3)),
+        link_inertia=inertia, tool=[0.1, -0.05, 0.2], payload=2.0,
+    )  # fmt: skip
+
+
+ARMS = {
+    "default": lambda: jh.default_plant(payload=7.0).arm,
+    "planar_2dof": planar_arm,
+    "skew_4dof": lambda: skew_arm(n=4),
+}
+GRAVITY = jnp.array([0.0, 0.0, -9.81])
+
+
+def _assert_dynamics_equal(arm, terms_fn, rng, samples=5):
+    """terms_fn(arm, q, qd, qdd) -> (T, h, M) as tuples, against the array Newton-Euler."""
+    n = arm.n_joints
+    fast = jax.jit(lambda a, q, qd, qdd: jax.tree_util.tree_map(jnp.asarray, terms_fn(a, q, qd, qdd)))
+    ref = jax.jit(lambda a, q, qd, qdd: arm_lib.torque_and_rate_terms(a, q, qd, qdd, GRAVITY))
+    for _ in range(samples):
+        q, qd, qdd = (jnp.asarray(rng.normal(size=n)) for _ in range(3))
+        (t, h, m), (t0, h0, m0) = fast(arm, q, qd, qdd), ref(arm, q, qd, qdd)
+        scale = lambda a: 1e-12 * max(1.0, float(np.abs(a).max()))
+        np.testing.assert_allclose(jnp.stack(t), t0, rtol=0, atol=scale(t0))
+        np.testing.assert_allclose(jnp.stack(h), h0, rtol=0, atol=scale(h0))
+        np.testing.assert_allclose(jnp.array(m), m0, rtol=0, atol=scale(m0))
+
+
+def _recursion(spec):
+    def terms(arm, q, qd, qdd):
+        p = karm.ArmScalars.from_arm(spec, arm, GRAVITY)
+        return karm.torque_terms(spec, p, tuple(q), tuple(qd), tuple(qdd))
+
+    return terms
+
+
+def _closed(spec, fn):
+    return lambda arm, q, qd, qdd: fn(karm.ArmScalars.from_arm(spec, arm, GRAVITY), tuple(q), tuple(qd), tuple(qdd))
+
+
+@pytest.mark.parametrize("name", ARMS)
+def test_kernel_dynamics_equal_reference(name, rng):
+    """T, h of (15) and M from the folded scalar recursion = the array Newton-Euler."""
+    arm = ARMS[name]()
+    _assert_dynamics_equal(arm, _recursion(karm.ArmSpec.from_arm(arm, GRAVITY)), rng)
+
+
+def test_shipped_closed_form_equals_reference(rng):
+    """The default arm's generated closed form (shipped) = the array Newton-Euler, at
+    random payloads and link parameters (they stay symbols in the closed form)."""
+    spec = karm.ArmSpec.from_arm(jh.default_plant().arm, GRAVITY)
+    fn = symbolic.load(spec)
+    assert fn is not None, "the default arm's closed form must ship with the package"
+    for m2, l2, xi in ((12.0, 0.6, 0.0), (14.5, 0.55, 7.5)):
+        arm = jh.default_plant(payload=xi, m2=m2, l2=l2).arm
+        assert karm.ArmSpec.from_arm(arm, GRAVITY) == spec
+        _assert_dynamics_equal(arm, _closed(spec, fn), rng, samples=3)
+    # structural zeros of the default geometry come out exactly: M12 = M13 = 0
+    p = karm.ArmScalars.from_arm(spec, jh.default_plant().arm, GRAVITY)
+    m = fn(p, (jnp.asarray(0.3),) * 3, (jnp.asarray(0.1),) * 3, (jnp.asarray(0.2),) * 3)[2]
+    assert m[0][1] == 0 and m[0][2] == 0
+
+
+def test_generated_closed_form_for_a_new_arm(tmp_path, rng, monkeypatch):
+    """generate() for a user's arm writes a module that equals the recursion and is found by load()."""
+    monkeypatch.setenv("JAXHYDRO_CACHE", str(tmp_path))
+    arm = planar_arm()
+    spec = karm.ArmSpec.from_arm(arm, GRAVITY)
+    monkeypatch.setitem(symbolic._LOADED, symbolic.spec_key(spec), None)
+    path = symbolic.generate(spec)
+    assert path.parent == tmp_path / "closed_forms" and path.exists()
+    symbolic._LOADED.pop(symbolic.spec_key(spec))
+    fn = symbolic.load(spec)
+    assert fn is not None
+    _assert_dynamics_equal(arm, _closed(spec, fn), rng)
+
+
+@pytest.mark.parametrize("name", ARMS)
+def test_kernel_plant_rhs_equals_reference(name, rng):
+    arm = ARMS[name]()
+    n = arm.n_joints
+    plant = jh.Plant(arm=arm, actuators=jh.Actuators.uniform(n, Kt=3e-12), gravity=[0, 0, -9.81], u_max=10.0)
+
+    spec = karm.ArmSpec.from_arm(plant.arm, plant.gravity)
+
+    @jax.jit
+    def fast(plant, x, u):  # the plant traced, its geometry (spec) static
+        kern = PlantKernel.build(plant, spec)
+        return jnp.stack(kern.rhs(tuple(x), tuple(u))), jnp.stack(kern.terms(tuple(x))[3])
+
+    reference = jax.jit(lambda p, x, u: (p.rhs(x, u), p.load_pressure(x)))
+    for _ in range(4):
+        x = jnp.asarray(rng.normal(size=3 * n)) * jnp.tile(jnp.array([3.0, 2.0, 50.0]), n)
+        u = jnp.asarray(rng.uniform(-4, 4, n))
+        xdot, p_l = fast(plant, x, u)
+        ref, p_ref = reference(plant, x, u)
+        np.testing.assert_allclose(xdot, ref, rtol=1e-12, atol=1e-12 * float(jnp.abs(ref).max()))
+        np.testing.assert_allclose(p_l, p_ref, rtol=1e-12, atol=1e-12 * float(jnp.abs(p_ref).max()))
+
+
+def test_fast_rollout_equals_reference_rollout(plant10):
+    pismc = jh.PISMC.design(jh.default_plant(), REF)
+    fast = jh.simulate(plant10, pismc, REF, t_final=0.5, kernel="fast")
+    ref = jh.simulate(plant10, pismc, REF, t_final=0.5, kernel="reference")
+    for field in ("q", "u", "sigma", "load_pressure", "x"):
+        a, b = getattr(fast, field), getattr(ref, field)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-11 * float(jnp.abs(b).max()), err_msg=field)
+    np.testing.assert_allclose(fast.summary.rms_error, ref.summary.rms_error, rtol=1e-9)
+    # a failing run stops at the same sample on both paths
+    weak = jh.default_plant(payload=10.0, Ps=3e6)
+    a, b = (jh.simulate(weak, pismc, REF, t_final=0.5, kernel=k) for k in ("fast", "reference"))
+    assert int(a.status) == int(b.status) == jh.Status.OVERPRESSURE
+    assert float(a.t_stop) == float(b.t_stop)
+
+
+def test_fast_rollout_on_a_user_arm_equals_reference():
+    """Any arm the package accepts: the user-defined planar arm (horizontal: gravity
+    along its joint axes), IJC moving it."""
+    arm = planar_arm()
+    plant = jh.Plant(arm=arm, actuators=jh.Actuators.uniform(2), gravity=[0, -9.81, 0], u_max=10.0)
+    ref2 = jh.CycloidalReference(q_start=[0.2, -0.4], q_goal=[0.3, -0.3], duration=0.25)
+    ijc = jh.IJC.design(plant, ref2)
+    a, b = (jh.simulate(plant, ijc, ref2, t_final=0.25, kernel=k) for k in ("fast", "reference"))
+    assert int(a.status) == int(b.status) == jh.Status.FINISHED
+    np.testing.assert_allclose(a.x, b.x, rtol=0, atol=1e-11 * float(jnp.abs(b.x).max()))
+
+
+def test_traced_geometry_falls_back_to_reference_with_a_warning(plant0):
+    """Geometry that is traced cannot be folded: simulate says so and takes the reference path."""
+    from jaxhydro.rollout import _fast_spec
+
+    def decide(axis):
+        arm = eqx.tree_at(lambda a: a.joint_axis, plant0.arm, axis)
+        return _fast_spec(eqx.tree_at(lambda p: p.arm, plant0, arm), "sampled", None, "auto")
+
+    with pytest.warns(UserWarning, match="joint_axis and joint_rotation are traced"):
+        jax.eval_shape(lambda a: (decide(a), a)[1], plant0.arm.joint_axis)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert decide(plant0.arm.joint_axis) is not None
+    lin = jh.LinearPlant(*jh.PISMC.design(plant0, REF).nominal, n_g=plant0.n_g)
+    with pytest.raises(ValueError, match="kernel='fast' cannot run this rollout: the plant is a LinearPlant"):
+        jh.simulate(lin, jh.PISMC.design(plant0, REF), REF, t_final=0.1, kernel="fast")
+
+
+def test_simulate_batch_equals_vmap_and_shards(plant0):
+    pismc = jh.PISMC.design(plant0, REF)
+    xs = jnp.array([0.0, 3.0, 10.0])
+    make = lambda xi: jh.default_plant(payload=xi, beta_e=1e9 * (1 + 0.02 * xi))
+    batch = jh.simulate_batch(jax.vmap(make)(xs), pismc, REF, t_final=0.1, save_every=50)
+    ref = jax.vmap(lambda xi: jh.simulate(make(xi), pismc, REF, t_final=0.1, save_every=50))(xs)
+    assert batch.q.shape == (3, 3, 3)
+    np.testing.assert_allclose(batch.q, ref.q, rtol=0, atol=1e-14)
+    np.testing.assert_array_equal(batch.status, ref.status)
+    with pytest.raises(TypeError, match="plants must be a batched jaxhydro.Plant"):
+        jh.simulate_batch(jh.LinearPlant(*pismc.nominal, n_g=plant0.n_g), pismc, REF)
