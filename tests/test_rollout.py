@@ -205,3 +205,17 @@ def test_reference_of_wrong_length(plant0, pismc):
     short = jh.CycloidalReference(q_start=[0.0, 0.0], q_goal=[1.0, 1.0], duration=1.0)
     with pytest.raises(ValueError, match="reference has 2 joints, the plant 3"):
         jh.simulate(plant0, pismc, short)
+
+
+def test_entry_point_checks_argument_kinds_and_accepts_0d_times(plant0, pismc):
+    with pytest.raises(TypeError, match="plant must be a jaxhydro.AbstractPlant, got CycloidalReference"):
+        jh.simulate(REF, pismc, plant0)
+    with pytest.raises(TypeError, match="controller must be a jaxhydro.AbstractController, got Plant"):
+        jh.simulate(plant0, plant0, REF)
+    with pytest.raises(ValueError, match="t_final must be a positive finite number of seconds"):
+        jh.simulate(plant0, pismc, REF, t_final=jnp.array([0.5, 1.0]))
+    with pytest.raises(ValueError, match="kernel must be one of"):
+        jh.simulate(plant0, pismc, REF, kernel="gpu")
+    a = jh.simulate(plant0, pismc, REF, t_final=jnp.array(T_SHORT), dt=np.float64(1e-3))
+    b = jh.simulate(plant0, pismc, REF, t_final=T_SHORT)
+    np.testing.assert_array_equal(a.q, b.q)
