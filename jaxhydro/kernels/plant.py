@@ -87,7 +87,7 @@ class PlantKernel:
         return self.spec.n_joints
 
     def split(self, x):
-        n = self.n_joints
+        """(thm, thm', thm'') per joint from the state tuple."""
         return x[0::3], x[1::3], x[2::3]
 
     def load_pressure(self, thm, thm_d, thm_dd, torque):

@@ -8,7 +8,6 @@ kernel (`fast.py`) is tested against this.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import ClassVar
 
 import diffrax
@@ -16,10 +15,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float, Int
 
-from ..controller import AbstractController
-from ..plant import AbstractPlant, saturate
+from ..plant import saturate
 from .results import Acc, SimResult, Status, bookkeep, sample_check
 
 
