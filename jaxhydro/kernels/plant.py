@@ -46,20 +46,20 @@ class JointCoefficients:
     pressure: tuple
 
     @classmethod
-    def of(cls, act, i):
-        g = lambda name: getattr(act, name)[i]
-        k = 4 * g("beta_e") / g("Vt")
-        jm = g("Jm")
-        a = act.a[i]
-        inv_dm = 1.0 / g("Dm")
-        ggn = g("G") * g("Gn")
-        return cls(
-            jm=jm, ng=g("n_g"), ja=(jm * a[0], jm * a[1], jm * a[2]), jf=jm * act.f[i],
-            jnu3=-ggn * k * g("Kt"), jnu2=-3 * ggn,
-            valve=k * g("Dm") * g("Cd") * g("w") * g("Kv") / jnp.sqrt(g("rho")),
-            ps=g("Ps"),
-            pressure=(jm * inv_dm, g("Bm") * inv_dm, g("G") * inv_dm, ggn * inv_dm, g("n_g") * inv_dm),
-        )  # fmt: skip
+    def all(cls, act) -> tuple:
+        """One per joint, from the `Actuators` coefficients of (6)-(10)."""
+        k, a, f = act.hydraulic_stiffness, act.a, act.f
+        valve = act.Jm * act.input_gain_nominal / jnp.sqrt(act.Ps)  # Jm b per sqrt(pressure drop)
+        inv_dm, ggn = 1.0 / act.Dm, act.G * act.Gn
+        return tuple(
+            cls(
+                jm=act.Jm[i], ng=act.n_g[i], ja=tuple(act.Jm[i] * a[i, j] for j in range(3)), jf=act.Jm[i] * f[i],
+                jnu3=-ggn[i] * k[i] * act.Kt[i], jnu2=-3 * ggn[i], valve=valve[i], ps=act.Ps[i],
+                pressure=(act.Jm[i] * inv_dm[i], act.Bm[i] * inv_dm[i], act.G[i] * inv_dm[i], ggn[i] * inv_dm[i],
+                          act.n_g[i] * inv_dm[i]),
+            )  # fmt: skip
+            for i in range(act.Jm.shape[0])
+        )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,11 +74,10 @@ class PlantKernel:
     @classmethod
     def build(cls, plant, spec: karm.ArmSpec | None = None) -> "PlantKernel":
         spec = spec or karm.ArmSpec.from_arm(plant.arm, plant.gravity)
-        n = spec.n_joints
         return cls(
             spec=spec,
             arm=karm.ArmScalars.from_arm(spec, plant.arm, plant.gravity),
-            joints=tuple(JointCoefficients.of(plant.actuators, i) for i in range(n)),
+            joints=JointCoefficients.all(plant.actuators),
             u_max=plant.u_max,
         )
 

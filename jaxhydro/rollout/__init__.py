@@ -11,7 +11,7 @@ Two modes:
   (Tsit5); meant for smooth switching functions, to check the sampled loop.
 
 Two implementations of the sampled loop give the same trajectories (the tests
-hold them together to 1e-12):
+hold them together to 1e-11, the plant's dynamics to 1e-12):
 
 * `fast` (used whenever it can be): the plant as a scalar kernel with the
   arm's geometry folded in (`jaxhydro.kernels`), the batch the minor axis

@@ -55,29 +55,24 @@ def rk4_period(kern: PlantKernel, x, u, h, first_terms):
     return tuple(a + h * t for a, t in zip(x, total))
 
 
-def _segment_length(count: int) -> int:
-    """A divisor of count near sqrt(count) (count itself when there is none close)."""
-    root = math.sqrt(count)
-    for d in sorted(range(1, count + 1), key=lambda d: abs(d - root)):
-        if count % d == 0 and root / 2 <= d <= 2 * root:
-            return d
-    return count
-
-
 def _run(step, carry, k_start, count: int, checkpoint: bool):
-    """`count` steps from index k_start (the step is traced once). With
-    `checkpoint`, as about sqrt(count) rematerialised segments of about
-    sqrt(count) steps: reverse mode stores O(sqrt(count)) states."""
+    """`count` steps from index k_start, outputs dropped. With `checkpoint`: about
+    sqrt(count) rematerialised segments of about sqrt(count) steps (and the
+    remainder), so reverse mode stores O(sqrt(count)) states."""
     ks = k_start + jnp.arange(count)
-    length = _segment_length(count) if checkpoint else count
-    if length == count:
+    length = max(1, round(math.sqrt(count)))
+    if not checkpoint or length < 2:
         return jax.lax.scan(step, carry, ks)[0]
 
     @jax.checkpoint
     def segment(c, k_seg):
         return jax.lax.scan(step, c, k_seg)[0], None
 
-    return jax.lax.scan(segment, carry, ks.reshape(count // length, length))[0]
+    number = count // length
+    carry = jax.lax.scan(segment, carry, ks[: number * length].reshape(number, length))[0]
+    if count > number * length:  # the remainder (traces the step a second time)
+        carry = jax.lax.scan(step, carry, ks[number * length :])[0]
+    return carry
 
 
 @eqx.filter_jit

@@ -122,7 +122,7 @@ class Acc(eqx.Module):
 
     def summary(self) -> Summary:
         c = jnp.maximum(self.count, 1.0)
-        st = lambda f: _stack(f)
+        st = _stack
         return Summary(
             rms_error=jnp.sqrt(st(self.sq_err) / c), max_error=st(self.max_err),
             rms_u=jnp.sqrt(st(self.sq_u) / c), u_total_variation=st(self.tv_u),
