@@ -35,6 +35,7 @@ from .controller import AbstractController, ControlInfo, ControllerState
 from .pismc import PISMC
 from .ijc import IJC
 from .rollout import RK4, SimResult, Status, Summary, simulate, simulate_batch
+from .studies import LogNormal, MonteCarloResult, Normal, Uncertainty, Uniform, monte_carlo
 
 __all__ = [
     "__version__",
@@ -54,6 +55,12 @@ __all__ = [
     "UnitVector",
     "simulate",
     "simulate_batch",
+    "LogNormal",
+    "MonteCarloResult",
+    "Normal",
+    "Uncertainty",
+    "Uniform",
+    "monte_carlo",
     "AbstractPlant",
     "Actuators",
     "Arm",

@@ -16,6 +16,51 @@ def _reproduce(args) -> int:
     return 0 if all(report["checks"].values()) or not args.strict else 1
 
 
+def _montecarlo(args) -> int:
+    import jax
+
+    if args.num_processes > 1:  # before JAX starts its backend
+        if not args.coordinator:
+            raise SystemExit("jaxhydro montecarlo: --num-processes > 1 needs --coordinator HOST:PORT")
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    from . import CycloidalReference, default_plant
+    from .reproduce import PAPER_MOTION
+    from .studies import gains as gains_lib, robustness
+    from .studies.uncertainty import Uncertainty
+
+    try:
+        unc = Uncertainty.from_json(args.uncertainty) if args.uncertainty else Uncertainty.paper_default()
+        names = [c.strip() for c in args.controllers.split(",") if c.strip()]
+        for c in names:
+            if c not in gains_lib.CONTROLLERS:
+                raise ValueError(f"--controllers: unknown controller {c!r}; choose from {sorted(gains_lib.CONTROLLERS)}")
+        given = {}
+        for path in args.gains or []:
+            g = gains_lib.load(path)
+            given[g["controller"]] = g
+        unused = set(given) - set(names)
+        if unused:
+            raise ValueError(f"--gains given for {sorted(unused)}, which --controllers does not run")
+        reference = CycloidalReference(**PAPER_MOTION)
+        plant = default_plant()
+        controllers = {c: gains_lib.design(c, plant, reference, given.get(c)) for c in names}
+        grad_for = [] if args.gradient_for == "none" else [c.strip() for c in args.gradient_for.split(",")]
+        summary = robustness.run(
+            plant, controllers, reference, unc, args.samples, out=args.out, seed=args.seed, chunk=args.chunk,
+            resume=args.resume, t_final=args.t_final, dt=args.dt, envelope_every=args.envelope_every,
+            gradient_for=grad_for, starts=args.worst_case_starts, steps=args.worst_case_steps,
+            learning_rate=args.learning_rate, sensitivity_batch=args.sensitivity_batch, progress=not args.quiet,
+        )  # fmt: skip
+    except (ValueError, TypeError) as exc:
+        print(f"jaxhydro montecarlo: {exc}", file=sys.stderr)
+        return 2
+    if jax.process_index() == 0:
+        print(robustness.table(summary))
+        print(f"written to {args.out}/ (summary.json, chunks/, figures)")
+    return 0
+
+
 def _bench(args) -> int:
     import os
     import pathlib
@@ -41,6 +86,53 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="reproduce_out", help="output folder (default: %(default)s)")
     r.add_argument("--strict", action="store_true", help="exit 1 if any of the study's bars fails")
     r.set_defaults(func=_reproduce)
+    m = sub.add_parser(
+        "montecarlo",
+        help="robustness study: the default arm under sampled payload and hydraulic parameters",
+        description="Monte Carlo over plant parameters: every controller designed once on the nominal default arm, "
+        "every sample runs the paper's closed loop (chunked, sharded over all local devices, results written per "
+        "chunk). Then the worst case by gradient and the sensitivity ranking. Writes OUT/summary.json, "
+        "OUT/chunks/*.npz, OUT/envelope.npz and figures.",
+    )
+    m.add_argument("--samples", type=int, default=1000, help="number of sampled plants (default: %(default)s)")
+    m.add_argument("--uncertainty", metavar="SPEC.json",
+                   help="JSON file (or inline JSON) name -> distribution, e.g. "
+                   '{"payload": {"dist": "uniform", "low": 0, "high": 10}, "Kt": {"dist": "normal", "mean": 1, '
+                   '"std": 0.05, "relative": true, "per_joint": true}}; dists: uniform (low, high), normal (mean, '
+                   "std), lognormal (median, sigma). Default: payload uniform 0-10 kg; beta_e, Kt, Vt, Bm, Ps one "
+                   "relative factor per sample, uniform 0.9-1.1")  # fmt: skip
+    m.add_argument("--controllers", default="pismc,ijc", help="comma-separated: pismc, ijc (default: %(default)s)")
+    m.add_argument("--seed", type=int, default=0, help="jax.random seed: same seed, same samples (default: %(default)s)")
+    m.add_argument("--out", default="montecarlo_out", help="output folder (default: %(default)s)")
+    m.add_argument("--chunk", type=int, default=1024,
+                   help="samples per compiled batch; memory is bounded by it (default: %(default)s)")
+    m.add_argument("--resume", action="store_true",
+                   help="continue the study in --out: finished chunks are read back, not recomputed "
+                   "(refused if the settings differ)")  # fmt: skip
+    m.add_argument("--gains", action="append", metavar="gains.json",
+                   help="gains file from jaxhydro tune ({'controller': 'pismc', 'poles': ..., ...}); "
+                   "repeat for each controller")  # fmt: skip
+    m.add_argument("--t-final", type=float, default=3.0, help="simulated time per sample, s (default: %(default)s)")
+    m.add_argument("--dt", type=float, default=1e-3, help="control period, s (default: %(default)s)")
+    m.add_argument("--envelope-every", type=int, default=10,
+                   help="keep the tracking error every this many control periods, for the envelopes "
+                   "(default: %(default)s)")  # fmt: skip
+    m.add_argument("--gradient-for", default="pismc",
+                   help="controllers to study by gradient (worst case, sensitivity), comma-separated, or 'none' "
+                   "(default: %(default)s)")  # fmt: skip
+    m.add_argument("--worst-case-starts", type=int, default=4,
+                   help="gradient ascent starts from this many worst samples; 0 skips it (default: %(default)s)")
+    m.add_argument("--worst-case-steps", type=int, default=20, help="ascent steps per start (default: %(default)s)")
+    m.add_argument("--learning-rate", type=float, default=0.05,
+                   help="adam step, as a fraction of each parameter's box (default: %(default)s)")
+    m.add_argument("--sensitivity-batch", type=int, default=32,
+                   help="samples the sensitivity gradient averages over; 0 skips it (default: %(default)s)")
+    m.add_argument("--quiet", action="store_true", help="no progress bars")
+    m.add_argument("--coordinator", metavar="HOST:PORT",
+                   help="jax.distributed coordinator (e.g. 127.0.0.1:12345), with --num-processes and --process-id")
+    m.add_argument("--num-processes", type=int, default=1, help="processes in the study (default: %(default)s)")
+    m.add_argument("--process-id", type=int, default=0, help="this process's index (default: %(default)s)")
+    m.set_defaults(func=_montecarlo)
     b = sub.add_parser("bench", help="run the benchmark suite (same as python -m benchmarks)")
     b.add_argument("rest", nargs=argparse.REMAINDER, help="arguments for the suite (see --help there)")
     b.set_defaults(func=_bench)

@@ -82,10 +82,13 @@ class AbstractController(eqx.Module):
 def validate_poles(poles, n_joints: int) -> np.ndarray | Float[Array, "n 3"]:
     """Poles (N, 3) per joint: real part < 0, complex ones with their conjugate."""
     poles_arr = jnp.asarray(poles)
+    if poles_arr.shape not in ((3,), (n_joints, 3)):
+        raise ValueError(
+            f"poles must have shape ({n_joints}, 3) (three per joint) or (3,) (the same three for every joint), "
+            f"got shape {poles_arr.shape}"
+        )
     if poles_arr.ndim == 1:
-        poles_arr = jnp.broadcast_to(poles_arr, (n_joints, poles_arr.shape[0]))
-    if poles_arr.shape != (n_joints, 3):
-        raise ValueError(f"poles must have shape ({n_joints}, 3) (or (3,) for all joints), got {poles_arr.shape}")
+        poles_arr = jnp.broadcast_to(poles_arr, (n_joints, 3))
     if _checks.is_concrete(poles_arr):
         p = np.asarray(poles_arr, dtype=complex)
         if not np.all(np.isfinite(p)) or np.any(p.real >= 0):

@@ -8,9 +8,11 @@ and Omega_i from thm_d''' = a_i . Xd_i + b_i Omega_i.
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from . import _checks
 from .controller import AbstractController, ControlInfo, feedforward, place_poles, validate_poles
 from .nominal import nominal_input_rows
 
@@ -36,12 +38,18 @@ class IJC(AbstractController):
             raise ValueError(f"reference has {reference.n_joints} joints, the plant {n}")
         poles = validate_poles(poles, n)
         q_bar = reference.midpoint if q_bar is None else jnp.asarray(q_bar, dtype=float)
-        a_r, b_r = nominal_input_rows(
-            plant, q_bar, payload_bar, decoupled=True, leakage_damping=leakage_damping
-        )
-        return cls(n_g=plant.n_g, a_r=a_r, b_r=b_r, k=place_poles(a_r, b_r, poles))
+        _checks.check_shape("q_bar", q_bar, (n,))
+        _checks.check_nonnegative("payload_bar", payload_bar, "kg")
+        a_r, b_r, k = _design(plant, q_bar, jnp.asarray(payload_bar, dtype=float), poles, leakage_damping)
+        return cls(n_g=plant.n_g, a_r=a_r, b_r=b_r, k=k)
 
     def law(self, x, xd, jd, xi):
         omega = feedforward(jnp.diag(1.0 / jnp.diag(self.b_r)), self.a_r, xd, jd)
         u = self.k @ (x - xd) + omega
         return u, ControlInfo(sigma=jnp.zeros_like(omega), rho=jnp.zeros((), dtype=x.dtype))
+
+
+@eqx.filter_jit  # one compiled design per plant structure (eager, it costs a second of dispatch)
+def _design(plant, q_bar, payload_bar, poles, leakage_damping: bool):
+    a_r, b_r = nominal_input_rows(plant, q_bar, payload_bar, decoupled=True, leakage_damping=leakage_damping)
+    return a_r, b_r, place_poles(a_r, b_r, poles)

@@ -17,6 +17,7 @@ sees only its own reflected inertia Jm + n_g^2 M_ii(q_bar, xi_bar).
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -55,8 +56,13 @@ def nominal_input_rows(
     """
     _checks.check_shape("q_bar", q_bar, (plant.n_joints,))
     _checks.check_nonnegative("payload", payload, "kg")
+    dtype = plant.actuators.Jm.dtype
+    return _nominal_rows(plant, jnp.asarray(q_bar, dtype), jnp.asarray(payload, dtype), decoupled, leakage_damping)
+
+
+@eqx.filter_jit  # compiled once per plant structure: eager, the mass matrix costs seconds
+def _nominal_rows(plant: Plant, q_bar, payload, decoupled: bool, leakage_damping: bool):
     act = plant.actuators
-    q_bar = jnp.asarray(q_bar, dtype=act.Jm.dtype)
     m = arm_lib.mass_matrix(plant.with_payload(payload).arm, q_bar)
     ng = act.n_g
     if decoupled:

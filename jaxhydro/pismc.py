@@ -11,6 +11,7 @@ is integrated with the plant.
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -76,31 +77,17 @@ class PISMC(AbstractController):
         _checks.check_positive("gammas", gammas)
         _checks.check_positive("delta", delta)
         q_bar = reference.midpoint if q_bar is None else jnp.asarray(q_bar, dtype=float)
-        a_r, b_r = nominal_input_rows(plant, q_bar, payload_bar, leakage_damping=leakage_damping)
-        if c3 is None:
-            d = jnp.diag(b_r)
-            c3 = jnp.sqrt(d[0] / d)
-        c3 = jnp.broadcast_to(jnp.asarray(c3, dtype=float), (n,))
-        c = jnp.zeros((n, 3 * n)).at[jnp.arange(n), 3 * jnp.arange(n) + 2].set(c3)
-        cb = c[:, 2::3] @ b_r
+        _checks.check_shape("q_bar", q_bar, (n,))
+        _checks.check_nonnegative("payload_bar", payload_bar, "kg")
+        if c3 is not None:
+            c3 = jnp.broadcast_to(jnp.asarray(c3, dtype=float), (n,))
+        fields = _design(plant, q_bar, jnp.asarray(payload_bar, dtype=float), poles, c3, leakage_damping)
+        cb = fields["c"][:, 2::3] @ fields["b_bar_r"]
         if _checks.is_concrete(cb):
             cond = np.linalg.cond(np.asarray(cb))
             if not np.isfinite(cond) or cond > 1e12:
                 raise ValueError(f"C B_bar must be nonsingular, its condition number is {cond:.3g}")
-        k = place_poles(a_r, b_r, poles)
-        a, b = chain(a_r, b_r)
-        return cls(
-            n_g=plant.n_g,
-            a_bar_r=a_r,
-            b_bar_r=b_r,
-            c=c,
-            k=k,
-            gammas=gammas,
-            switching=make_switching(switching, delta),
-            b_bar_inv=jnp.linalg.inv(b_r),
-            cb_inv=jnp.linalg.inv(cb),
-            integral_gain=c @ (a + b @ k),
-        )
+        return cls(n_g=plant.n_g, gammas=gammas, switching=make_switching(switching, delta), **fields)
 
     # --- derived matrices (cheap; XLA hoists them out of the loop) -------------
     @property
@@ -134,3 +121,20 @@ class PISMC(AbstractController):
     def sigma_rate(self, x, xdot, xd, xd_dot):
         """sigma' = C (X' - Xd') - C (A_bar + B_bar K) Z, for the hitting condition (34)."""
         return self.c @ (xdot - xd_dot) - self.integral_gain @ (x - xd)
+
+
+@eqx.filter_jit  # one compiled design per plant structure (eager, it costs seconds of dispatch)
+def _design(plant, q_bar, payload_bar, poles, c3, leakage_damping: bool) -> dict:
+    """The matrices of a PISMC design (MODEL.md 5); c3 None: sqrt(B_bar_11 / B_bar_ii)."""
+    n = plant.n_joints
+    a_r, b_r = nominal_input_rows(plant, q_bar, payload_bar, leakage_damping=leakage_damping)
+    if c3 is None:
+        d = jnp.diag(b_r)
+        c3 = jnp.sqrt(d[0] / d)
+    c = jnp.zeros((n, 3 * n), a_r.dtype).at[jnp.arange(n), 3 * jnp.arange(n) + 2].set(c3)
+    k = place_poles(a_r, b_r, poles)
+    a, b = chain(a_r, b_r)
+    return dict(
+        a_bar_r=a_r, b_bar_r=b_r, c=c, k=k, b_bar_inv=jnp.linalg.inv(b_r),
+        cb_inv=jnp.linalg.inv(c[:, 2::3] @ b_r), integral_gain=c @ (a + b @ k),
+    )  # fmt: skip

@@ -1,14 +1,22 @@
-"""Figures of rollouts (matplotlib, Agg backend: files only, no screen needed)."""
+"""Figures of rollouts and studies.
+
+Every function builds a `matplotlib.figure.Figure` without pyplot (no backend
+is chosen, so it works headless and leaves a notebook's inline backend alone),
+writes it to `path` when one is given, and returns it (a notebook shows it).
+"""
 
 from __future__ import annotations
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import numpy as np
+from matplotlib.figure import Figure
 
 STYLE = {"PISMC": dict(color="C0"), "IJC": dict(color="C3", ls="--"), "reference": dict(color="k", lw=0.8, ls=":")}
+
+
+def _save(fig, path):
+    if path is not None:
+        fig.savefig(path, dpi=120)
+    return fig
 
 
 def _style(name, styles=None):
@@ -20,7 +28,8 @@ def _style(name, styles=None):
 def _per_joint(results: dict, path, title: str, draw, ylabel):
     """One panel per joint; draw(ax, j) fills panel j."""
     n = next(iter(results.values())).q.shape[-1]
-    fig, axes = plt.subplots(n, 1, figsize=(8, 2.6 * n), sharex=True)
+    fig = Figure(figsize=(8, 2.6 * n))
+    axes = fig.subplots(n, 1, sharex=True)
     axes = np.atleast_1d(axes)
     for j, ax in enumerate(axes):
         draw(ax, j)
@@ -30,8 +39,7 @@ def _per_joint(results: dict, path, title: str, draw, ylabel):
     axes[0].set_title(title)
     axes[-1].set_xlabel("time (s)")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return _save(fig, path)
 
 
 def tracking(results: dict, path, title: str):
@@ -43,7 +51,7 @@ def tracking(results: dict, path, title: str):
         for name, r in results.items():
             ax.plot(r.t, r.q[:, j], label=name, lw=1.2, **_style(name))
 
-    _per_joint(results, path, title, draw, "q{j} (rad)")
+    return _per_joint(results, path, title, draw, "q{j} (rad)")
 
 
 def errors(results: dict, path, title: str):
@@ -55,7 +63,7 @@ def errors(results: dict, path, title: str):
             ax.semilogy(r.t, np.maximum(e, 1e-12), label=name, lw=1.0, **_style(name))
         ax.set_ylim(1e-9, None)
 
-    _per_joint(results, path, title, draw, "|e{j}| (rad)")
+    return _per_joint(results, path, title, draw, "|e{j}| (rad)")
 
 
 def inputs_and_pressures(results: dict, path, title: str, u_max=None, p_supply=None, styles=None):
@@ -65,7 +73,8 @@ def inputs_and_pressures(results: dict, path, title: str, u_max=None, p_supply=N
     """
     first = next(iter(results.values()))
     n = first.q.shape[-1]
-    fig, axes = plt.subplots(n, 2, figsize=(11, 2.6 * n), sharex=True)
+    fig = Figure(figsize=(11, 2.6 * n))
+    axes = fig.subplots(n, 2, sharex=True)
     for j in range(n):
         for name, r in results.items():
             st = {"lw": 0.9, **_style(name, styles)}
@@ -88,5 +97,82 @@ def inputs_and_pressures(results: dict, path, title: str, u_max=None, p_supply=N
         ax.set_xlabel("time (s)")
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    return _save(fig, path)
+
+
+# --- studies --------------------------------------------------------------------
+def error_envelopes(t, bands: dict, path=None, title="Tracking error over the samples"):
+    """Median and 5-95 % band of the tracking error per joint; bands: name -> (3, S, N)
+    quantiles (5, 50, 95 %) in rad, drawn in mrad."""
+    n = next(iter(bands.values())).shape[-1]
+    fig = Figure(figsize=(8, 2.6 * n))
+    axes = np.atleast_1d(fig.subplots(n, 1, sharex=True))
+    for j, ax in enumerate(axes):
+        for name, (lo, mid, hi) in bands.items():
+            st = _style(name.upper())
+            color = st.get("color")
+            ax.fill_between(t, 1e3 * lo[:, j], 1e3 * hi[:, j], alpha=0.25, color=color, lw=0)
+            ax.plot(t, 1e3 * mid[:, j], label=f"{name} median (band 5-95 %)", color=color, lw=1.0)
+        ax.set_ylabel(f"e{j + 1} (mrad)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="best", fontsize=8)
+    axes[0].set_title(title)
+    axes[-1].set_xlabel("time (s)")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def histograms(samples: dict, path=None, xlabel="worst-joint max error (mrad)", scale=1e3, title=None):
+    """One histogram per name (log-spaced bins): samples name -> (K,)."""
+    fig = Figure(figsize=(7, 4))
+    ax = fig.subplots()
+    data = {k: scale * np.asarray(v) for k, v in samples.items() if np.size(v)}
+    pos = np.concatenate([v[v > 0] for v in data.values()]) if data else np.array([1.0])
+    bins = np.geomspace(pos.min() * 0.9, pos.max() * 1.1, 60) if pos.size else 30
+    for name, v in data.items():
+        ax.hist(v, bins=bins, alpha=0.6, label=f"{name} (n={v.size})", color=_style(name.upper()).get("color"))
+    ax.set_xscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("samples")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def scatter(points: dict, path=None, xlabel="payload (kg)", ylabel="worst-joint max error (mrad)", scale=1e3,
+            title=None):  # fmt: skip
+    """points: name -> (x (K,), y (K,)), drawn with a log y axis (y times `scale`)."""
+    fig = Figure(figsize=(7, 4))
+    ax = fig.subplots()
+    for name, (x, y) in points.items():
+        ax.scatter(x, scale * np.asarray(y), s=4, alpha=0.5, label=name, color=_style(name.upper()).get("color"))
+    ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.legend(fontsize=8, markerscale=3)
+    ax.grid(alpha=0.3)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def bars(labels, values, path=None, xlabel="change of the mean worst-joint RMS error per 1-sigma shift (urad)",
+         scale=1e6, title=None):  # fmt: skip
+    """Horizontal bars, first label on top (a ranked table)."""
+    fig = Figure(figsize=(7, 0.4 * len(labels) + 1.5))
+    ax = fig.subplots()
+    v = scale * np.asarray(values, dtype=float)
+    y = np.arange(len(labels))[::-1]
+    ax.barh(y, v, color=["C3" if x > 0 else "C0" for x in v])
+    ax.set_yticks(y, labels)
+    ax.axvline(0, color="k", lw=0.6)
+    ax.set_xlabel(xlabel)
+    ax.grid(alpha=0.3, axis="x")
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    return _save(fig, path)

@@ -126,7 +126,9 @@ def test_certified_gammas_formula(plant0):
         (dict(poles=[-80, -100, 5]), "negative real part"),
         (dict(poles=[-80, -100, 0]), "negative real part"),
         (dict(poles=[-80 + 5j, -80 + 5j, -100]), "complex conjugates"),
-        (dict(poles=[[-80, -100]] * 3), r"poles must have shape \(3, 3\)"),
+        (dict(poles=[[-80, -100]] * 3), r"poles must have shape \(3, 3\) .* got shape \(3, 2\)"),
+        (dict(poles=[-80, -100]), r"or \(3,\) .* got shape \(2,\)"),  # the shape the user passed
+        (dict(payload_bar=-1.0), r"payload_bar must be finite and in \[0, inf\) kg"),
         (dict(gammas=[1e3, 0, 1e5]), r"gammas must be finite and in \(0, inf\)"),
         (dict(gammas=[1e3, 1e5]), r"gammas must have shape \(3,\)"),
         (dict(delta=-1.0), r"delta must be finite and in \(0, inf\)"),

@@ -142,5 +142,5 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
     )
     return SimResult(
         t=t, x=xs, q=q, q_ref=q_ref, u=u, sigma=sigma, load_pressure=p_l,
-        status=status, t_stop=t_stop, summary=acc.summary(),
+        status=status, t_stop=t_stop, summary=acc.summary(plant.input_limit),
     )  # fmt: skip

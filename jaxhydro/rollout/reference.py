@@ -103,7 +103,7 @@ def simulate_reference(plant, controller, reference, x0, max_error, cfg) -> SimR
     ts, xs, qs, qrefs, us, sigmas, pls = (jnp.concatenate([a, b[None]]) for a, b in zip(records, final))
     return SimResult(
         t=ts, x=xs, q=qs, q_ref=qrefs, u=us, sigma=sigmas, load_pressure=pls,
-        status=status, t_stop=t_stop, summary=acc.summary(),
+        status=status, t_stop=t_stop, summary=acc.summary(plant.input_limit),
     )  # fmt: skip
 
 
@@ -154,5 +154,5 @@ def _simulate_continuous(plant, controller, reference, x0, max_error, cfg) -> Si
     u = saturate(u_cmd, plant.input_limit)
     return SimResult(
         t=ts, x=xs, q=q, q_ref=q_ref, u=u, sigma=sigma, load_pressure=p_l,
-        status=status, t_stop=t_stop, summary=acc.summary(),
+        status=status, t_stop=t_stop, summary=acc.summary(plant.input_limit),
     )  # fmt: skip

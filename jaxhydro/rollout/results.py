@@ -14,7 +14,7 @@ from typing import ClassVar
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int
+from jaxtyping import Array, Bool, Float, Int
 
 from ..plant import saturate
 from ..utils import where
@@ -42,7 +42,16 @@ class Summary(eqx.Module):
 
     All (N,) per joint: rms_error, max_error (rad), rms_u (V), u_total_variation (V)
     of the applied input, peak_load_pressure (Pa), saturated_fraction (of samples
-    whose commanded |U| exceeds U_max).
+    whose commanded |U| exceeds U_max), u_high_frequency (V) and chattering (bool).
+
+    The chattering detector: u_high_frequency = 1/2 sum_k |U_k - 2 U_(k-1) + U_(k-2)|
+    is the total variation of U's increments, halved. A smooth input has
+    increments that change slowly, so it is a tiny part of TV(U) (below 2 % on
+    the paper's runs); an input that flips every sample (the sampled loop's
+    chattering) has it equal to TV(U). A joint chatters when
+    u_high_frequency > CHATTER_RATIO * TV(U) and > CHATTER_FLOOR * U_max
+    (0.25 and 0.05; 0.5 V when U_max is inf). A chattering run still
+    finishes (status 0): `SimResult.chattering` says so.
     """
 
     rms_error: Float[Array, " n"]
@@ -51,6 +60,19 @@ class Summary(eqx.Module):
     u_total_variation: Float[Array, " n"]
     peak_load_pressure: Float[Array, " n"]
     saturated_fraction: Float[Array, " n"]
+    u_high_frequency: Float[Array, " n"]
+    chattering: Bool[Array, " n"]
+
+
+CHATTER_RATIO = 0.25
+CHATTER_FLOOR = 0.05  # of U_max
+CHATTER_FLOOR_UNLIMITED = 0.5  # V, when U_max is inf
+
+
+def chattering(u_high_frequency, u_total_variation, u_max):
+    """Per joint: does the input chatter? (The detector of `Summary`.)"""
+    floor = jnp.where(jnp.isfinite(u_max), CHATTER_FLOOR * u_max, CHATTER_FLOOR_UNLIMITED)
+    return (u_high_frequency > CHATTER_RATIO * u_total_variation) & (u_high_frequency > floor)
 
 
 class SimResult(eqx.Module):
@@ -80,6 +102,11 @@ class SimResult(eqx.Module):
     def ok(self):
         return self.status == Status.FINISHED
 
+    @property
+    def chattering(self):
+        """True when any joint's input chatters (see `Summary`); the status stays 0."""
+        return jnp.any(self.summary.chattering, axis=-1)
+
 
 def _stack(x):
     return jnp.stack(x, axis=-1) if isinstance(x, tuple) else x
@@ -94,6 +121,8 @@ class Acc(eqx.Module):
     sq_u: object
     tv_u: object
     u_prev: object
+    du_prev: object
+    hf_u: object
     peak_p: object
     n_sat: object
 
@@ -102,31 +131,37 @@ class Acc(eqx.Module):
         """Zero accumulators shaped like `like` (an (N,) array or a tuple of scalars)."""
         z = _map(jnp.zeros_like, like)
         count = jnp.zeros((), jax.tree_util.tree_leaves(like)[0].dtype)
-        return cls(count, z, z, z, z, z, z, z)
+        return cls(count, z, z, z, z, z, z, z, z, z)
 
     def update(self, alive, err, u_cmd, p_l, u_max):
         """Add one sample; u_cmd is the commanded input, the statistics use the applied one."""
         a = alive.astype(self.count.dtype)
-        first = self.count == 0
+        first, second = self.count == 0, self.count <= 1
         u = _map(lambda v: saturate(v, u_max), u_cmd)
+        du = _map(lambda v, p: where(first, jnp.zeros_like(v), v - p), u, self.u_prev)
         return Acc(
             count=self.count + a,
             sq_err=_map(lambda s, e: s + a * e**2, self.sq_err, err),
             max_err=_map(lambda m, e: where(alive, jnp.maximum(m, jnp.abs(e)), m), self.max_err, err),
             sq_u=_map(lambda s, v: s + a * v**2, self.sq_u, u),
-            tv_u=_map(lambda s, v, p: s + a * where(first, jnp.zeros_like(v), jnp.abs(v - p)), self.tv_u, u, self.u_prev),
+            tv_u=_map(lambda s, d: s + a * jnp.abs(d), self.tv_u, du),
             u_prev=_map(lambda v, p: where(alive, v, p), u, self.u_prev),
+            du_prev=_map(lambda d, p: where(alive, d, p), du, self.du_prev),
+            hf_u=_map(lambda s, d, p: s + a * where(second, jnp.zeros_like(d), 0.5 * jnp.abs(d - p)), self.hf_u, du,
+                      self.du_prev),
             peak_p=_map(lambda m, p: where(alive, jnp.maximum(m, jnp.abs(p)), m), self.peak_p, p_l),
             n_sat=_map(lambda s, v: s + a * (jnp.abs(v) > u_max), self.n_sat, u_cmd),
         )
 
-    def summary(self) -> Summary:
+    def summary(self, u_max) -> Summary:
         c = jnp.maximum(self.count, 1.0)
         st = _stack
+        tv, hf = st(self.tv_u), st(self.hf_u)
         return Summary(
             rms_error=jnp.sqrt(st(self.sq_err) / c), max_error=st(self.max_err),
-            rms_u=jnp.sqrt(st(self.sq_u) / c), u_total_variation=st(self.tv_u),
+            rms_u=jnp.sqrt(st(self.sq_u) / c), u_total_variation=tv,
             peak_load_pressure=st(self.peak_p), saturated_fraction=st(self.n_sat) / c,
+            u_high_frequency=hf, chattering=chattering(hf, tv, u_max),
         )  # fmt: skip
 
 

@@ -1,0 +1,102 @@
+"""One prepared closed loop run per sample of uncertain parameters: what every study vmaps.
+
+`SampleRollout(values)` builds the sample's plant (`parameters.apply`) and runs
+the rollout (the fast kernel; the reference path for plants it cannot take),
+returning the per-sample metrics of `metrics`. It is an `equinox.Module`: the
+settings are static, so one compiled program serves every chunk of a study,
+and the function is differentiable in `values` (worst case, sensitivity, tuning).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from ..kernels.arm import ArmSpec, UnsupportedArm
+from ..rollout import _prepare
+from ..rollout.fast import simulate_fast
+from ..rollout.reference import simulate_reference
+from . import parameters
+
+PER_JOINT_METRICS = ("rms_error", "max_error", "rms_u", "u_total_variation", "peak_load_pressure", "time_at_limit")
+
+
+def metrics(result) -> dict:
+    """Per-sample metrics of a `SimResult`: the PER_JOINT_METRICS (N,) each (rad, rad, V, V,
+    Pa, s; time_at_limit = saturated fraction x t_stop), status, chattering, t_stop (s)
+    and the saved tracking error (S, N) rad as float32 (for envelopes)."""
+    s = result.summary
+    return dict(
+        rms_error=s.rms_error, max_error=s.max_error, rms_u=s.rms_u, u_total_variation=s.u_total_variation,
+        peak_load_pressure=s.peak_load_pressure, time_at_limit=s.saturated_fraction * result.t_stop,
+        status=result.status, chattering=result.chattering, t_stop=result.t_stop,
+        error=result.error.astype(jnp.float32),
+    )  # fmt: skip
+
+
+def _probe_spec(plant, probes):
+    """The kernel's ArmSpec for every plant the study may build: an entry is a structural
+    zero only if it is zero on the nominal plant and at the ends of every support."""
+    plants = [plant] + [parameters.apply(plant, v) for v in probes]
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *plants)
+    return ArmSpec.from_arm(stacked.arm, stacked.gravity, batched=True)
+
+
+class SampleRollout(eqx.Module):
+    """The closed loop of one sample: `__call__(values) -> SimResult`; `metrics(values) -> dict`."""
+
+    plant: object
+    controller: object
+    reference: object
+    x0: jax.Array
+    max_error: jax.Array
+    cfg: object = eqx.field(static=True)
+    spec: object = eqx.field(static=True)
+
+    @classmethod
+    def build(cls, plant, controller, reference, uncertainty, t_final=3.0, dt=1e-3, *, save_every=1,
+              checkpoint=False, max_error=float(np.pi)):  # fmt: skip
+        """Check the settings (before anything compiles) and fix the static parts."""
+        parameters.check_plant(plant, uncertainty.names)
+        cfg, _, x0, max_error = _prepare(
+            plant, controller, reference, t_final, dt, save_every=save_every, checkpoint=checkpoint,
+            max_error=max_error, kernel="reference",
+        )  # fmt: skip
+        support = uncertainty.support(plant)
+        probes = [{k: (lo if i == 0 else hi) for k, (lo, hi) in support.items()} for i in (0, 1)]
+        try:
+            spec = _probe_spec(plant, probes)
+        except UnsupportedArm:
+            spec = None
+        return cls(plant, controller, reference, x0, max_error, cfg, spec)
+
+    def __call__(self, values: dict):
+        p = parameters.apply(self.plant, values)
+        if self.spec is None:
+            return simulate_reference(p, self.controller, self.reference, self.x0, self.max_error, self.cfg)
+        return simulate_fast(p, self.controller, self.reference, self.x0, self.max_error, self.cfg, self.spec)
+
+    def metrics(self, values: dict) -> dict:
+        return metrics(self(values))
+
+
+@eqx.filter_jit
+def _run_batch(rollout: SampleRollout, values):
+    return jax.vmap(rollout.metrics)(values)
+
+
+def run_batch(rollout: SampleRollout, values: dict, devices=None) -> dict:
+    """Metrics of every sample of `values` (name -> (K, ...)) as NumPy arrays, the batch
+    sharded over `devices` (default: this process's local devices) on a 1-D mesh."""
+    devices = devices or jax.local_devices()
+    k = len(next(iter(values.values())))
+    pad = (-k) % len(devices)
+    if pad:
+        values = {n: np.concatenate([v, np.repeat(v[-1:], pad, 0)]) for n, v in values.items()}
+    sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+    values = jax.device_put({n: jnp.asarray(v) for n, v in values.items()}, sharding)
+    out = jax.device_get(_run_batch(rollout, values))
+    return {n: np.asarray(v)[:k] for n, v in out.items()}

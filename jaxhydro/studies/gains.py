@@ -1,0 +1,53 @@
+"""Controller gains as JSON (what `jaxhydro tune` writes and `--gains` reads).
+
+PISMC: {"controller": "pismc", "poles": [[p11, p12, p13], ...], "gammas": [g1, g2, g3],
+"delta": d, "c3": [c1, c2, c3]} (the keyword arguments of `PISMC.design`);
+IJC: {"controller": "ijc", "poles": [[...], ...]}. Keys left out take the defaults.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+
+from ..ijc import IJC
+from ..pismc import PISMC
+
+CONTROLLERS = {"pismc": PISMC, "ijc": IJC}
+GAIN_KEYS = {"pismc": ("poles", "gammas", "delta", "c3"), "ijc": ("poles",)}
+
+
+def load(path) -> dict:
+    """Read and check a gains file; returns the dict (with 'controller')."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise ValueError(f"gains file {str(path)!r} does not exist")
+    try:
+        gains = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"gains file {str(path)!r} is not valid JSON ({exc})") from None
+    return check(gains, str(path))
+
+
+def check(gains: dict, where: str = "gains") -> dict:
+    if not isinstance(gains, dict) or gains.get("controller") not in CONTROLLERS:
+        raise ValueError(f"{where}: 'controller' must be one of {sorted(CONTROLLERS)}")
+    name = gains["controller"]
+    extra = set(gains) - set(GAIN_KEYS[name]) - {"controller"}
+    if extra:
+        raise ValueError(f"{where}: unknown key(s) {sorted(extra)} for {name}; allowed: {list(GAIN_KEYS[name])}")
+    return gains
+
+
+def design(name: str, plant, reference, gains: dict | None = None):
+    """Design controller `name` ('pismc' or 'ijc') on the nominal `plant`, with `gains` if given."""
+    if name not in CONTROLLERS:
+        raise ValueError(f"unknown controller {name!r}; choose from {sorted(CONTROLLERS)}")
+    kw = {}
+    if gains is not None:
+        check(gains)
+        if gains["controller"] != name:
+            raise ValueError(f"the gains are for {gains['controller']!r}, not {name!r}")
+        kw = {k: v for k, v in gains.items() if k != "controller"}
+    return CONTROLLERS[name].design(plant, reference, **kw)
+

@@ -1,0 +1,313 @@
+"""Monte Carlo robustness studies: `monte_carlo(plant, controllers, reference, uncertainty, n_samples)`.
+
+Every controller is designed once (by the caller) on the nominal plant; sample
+i draws its parameters from `uncertainty` (by index, so chunking does not
+change them), builds its plant and runs the same closed loop. Samples go in
+chunks of `chunk`: each chunk is one vmapped program, compiled once per
+controller and sharded over this process's local devices (`batch.run_batch`).
+With several processes (`jax.distributed`), process p takes chunks p, p + P,
+... and process 0 writes the summary once all are done.
+
+On disk (`out`): `config.json` (the settings; a resume must match them),
+`chunks/chunk_KKKKK.npz` (the chunk's sample indices, parameter values and
+every controller's per-sample metrics, written atomically as each chunk
+finishes), then `summary.json`, `envelope.npz` and the figures. A killed run
+resumes with `resume=True`: finished chunks are read back, not recomputed.
+
+Per-sample status: the rollout's (`Status`, 0 finished) or REJECTED (5): a
+sample whose parameters fall outside their physical range (a negative mass
+from a wide normal) is not clipped but rejected, counted and not simulated.
+Failed and rejected samples are counted by status and left out of the
+statistics; chattering samples (finished, see `Summary`) are counted apart and
+kept in them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import pathlib
+import time
+
+import jax
+import numpy as np
+
+from .._version import __version__
+from ..rollout import Status
+from . import batch as batch_lib
+from .uncertainty import Uncertainty
+
+REJECTED = 5
+FAILURES = {Status.NONFINITE: "non_finite", Status.DIVERGED: "diverged", Status.OVERPRESSURE: "overpressure",
+            Status.SOLVER_FAILED: "solver_failed", REJECTED: "rejected"}  # fmt: skip
+QUANTILES = (("q05", 0.05), ("q50", 0.50), ("q95", 0.95), ("q99", 0.99))
+MEMORY_FRACTION = 0.5  # a chunk may use at most this share of the machine's memory
+
+
+def fingerprint(tree) -> str:
+    """A short hash of a pytree's structure and leaf values (plants, controllers)."""
+    h = hashlib.sha256(str(jax.tree_util.tree_structure(tree)).encode())
+    for leaf in jax.tree_util.tree_leaves(tree):
+        h.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _memory_bytes() -> int:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 8 << 30
+
+
+def chunk_bytes(chunk: int, n_steps: int, n_joints: int, save_every: int) -> int:
+    """Rough peak memory of one chunk: the saved records of the rollout (t, x, q, q_ref,
+    u, sigma, P_L in float64) and the float32 error, per sample, plus working space."""
+    s = n_steps // save_every + 1
+    per_sample = 8 * s * (1 + 3 * n_joints + 5 * n_joints) + 4 * s * n_joints + (64 << 10)
+    return chunk * per_sample
+
+
+def check_settings(n_samples, chunk, n_steps, n_joints, save_every) -> None:
+    if not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
+        raise ValueError(f"n_samples must be an integer >= 1, got {n_samples!r}")
+    if not isinstance(chunk, (int, np.integer)) or chunk < 1:
+        raise ValueError(f"chunk must be an integer >= 1, got {chunk!r}")
+    need, have = chunk_bytes(chunk, n_steps, n_joints, save_every), _memory_bytes()
+    if need > MEMORY_FRACTION * have:
+        per = chunk_bytes(1, n_steps, n_joints, save_every)
+        fit = max(1, int(MEMORY_FRACTION * have // per))
+        raise ValueError(
+            f"chunk={chunk} needs about {need / 2**30:.1f} GB, more than {MEMORY_FRACTION:.0%} of this machine's "
+            f"{have / 2**30:.1f} GB; use a chunk <= {fit} (or a larger envelope_every)"
+        )
+
+
+@dataclasses.dataclass
+class MonteCarloResult:
+    """What `monte_carlo` returns: the summary (as in summary.json), the sampled
+    parameter values (name -> (n, ...)), and per controller the per-sample metrics
+    (name -> (n, ...)), with t_envelope (S,) s the times of the saved errors."""
+
+    summary: dict
+    values: dict
+    metrics: dict
+    t_envelope: np.ndarray
+    out: pathlib.Path | None
+
+
+def _config(plant, controllers, reference, uncertainty, n_samples, seed, chunk, t_final, dt, envelope_every):
+    return dict(
+        n_samples=int(n_samples), seed=int(seed), chunk=int(chunk), t_final=float(t_final), dt=float(dt),
+        envelope_every=int(envelope_every), uncertainty=uncertainty.to_json(),
+        controllers={name: fingerprint(c) for name, c in controllers.items()},
+        plant=fingerprint(plant), reference=fingerprint(reference),
+    )  # fmt: skip
+
+
+def _open_store(out, config, resume) -> pathlib.Path:
+    """Check (or create) the study folder; process 0 does it, the others wait at a barrier."""
+    out = pathlib.Path(out)
+    cfg_path = out / "config.json"
+    if jax.process_index() != 0:
+        pass
+    elif cfg_path.exists():
+        old = json.loads(cfg_path.read_text())
+        if not resume:
+            raise ValueError(
+                f"{str(out)!r} already holds a study (config.json); pass resume=True (--resume) to continue it, "
+                "or choose another output folder"
+            )
+        diff = sorted(k for k in set(old) | set(config) if k != "version" and old.get(k) != config.get(k))
+        if diff:
+            raise ValueError(
+                f"cannot resume into {str(out)!r}: it was made with other settings ({', '.join(diff)} differ); "
+                "nothing there was changed"
+            )
+    else:
+        (out / "chunks").mkdir(parents=True, exist_ok=True)
+        tmp = cfg_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({**config, "version": __version__}, indent=1))
+        os.replace(tmp, cfg_path)
+    return out
+
+
+def _chunk_path(out, k) -> pathlib.Path:
+    return pathlib.Path(out) / "chunks" / f"chunk_{k:05d}.npz"
+
+
+def _save_chunk(path, indices, values, results):
+    arrays = {"indices": indices}
+    arrays.update({f"param/{n}": v for n, v in values.items()})
+    for ctrl, res in results.items():
+        arrays.update({f"{ctrl}/{n}": v for n, v in res.items()})
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)  # atomic: a killed run leaves no half-written chunk
+
+
+def _load_chunk(path):
+    with np.load(path) as z:
+        values = {k[6:]: z[k] for k in z.files if k.startswith("param/")}
+        results = {}
+        for k in z.files:
+            if "/" in k and not k.startswith("param/"):
+                ctrl, name = k.split("/", 1)
+                results.setdefault(ctrl, {})[name] = z[k]
+        return z["indices"], values, results
+
+
+def run_chunk(rollouts, uncertainty, plant, key, indices, devices=None):
+    """Sample `indices`, reject the non-physical ones, run every controller's rollout.
+    Returns (values, {controller: metrics}) as NumPy arrays."""
+    values = uncertainty.sample(key, indices, plant)
+    ok = uncertainty.physical(values)
+    nominal = {n: np.broadcast_to(np.asarray(batch_lib.parameters.nominal(plant, n)), v.shape[1:]) for n, v in values.items()}
+    safe = {n: np.where(ok.reshape((-1,) + (1,) * (v.ndim - 1)), v, nominal[n]) for n, v in values.items()}
+    results = {}
+    for name, rollout in rollouts.items():
+        m = batch_lib.run_batch(rollout, safe, devices)
+        m["status"] = np.where(ok, m["status"], REJECTED)
+        m["chattering"] = m["chattering"] & ok
+        results[name] = m
+    return values, results
+
+
+def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n_samples: int, *, seed: int = 0,
+                chunk: int = 1024, out=None, resume: bool = False, t_final: float = 3.0, dt: float = 1e-3,
+                envelope_every: int = 10, max_error: float = float(np.pi), progress: bool = True,
+                devices=None) -> MonteCarloResult:  # fmt: skip
+    """Run `n_samples` closed loops per controller (`controllers`: name -> designed controller).
+
+    seed: the `jax.random` seed (same seed, same samples and results). chunk:
+    samples per compiled batch (memory is bounded by it). out: folder for the
+    per-chunk results and the summary (None: keep in memory only). resume:
+    continue the study in `out` (settings must match). envelope_every: keep the
+    tracking error every this many control periods (for envelopes). Every
+    setting is checked before anything compiles.
+    """
+    if not isinstance(uncertainty, Uncertainty):
+        raise TypeError(f"uncertainty must be a jaxhydro.Uncertainty, got {type(uncertainty).__name__}")
+    if not controllers:
+        raise ValueError("controllers must name at least one designed controller")
+    rollouts = {
+        name: batch_lib.SampleRollout.build(plant, c, reference, uncertainty, t_final, dt, save_every=envelope_every,
+                                            max_error=max_error)  # fmt: skip
+        for name, c in controllers.items()
+    }
+    cfg = next(iter(rollouts.values())).cfg
+    check_settings(n_samples, chunk, cfg.n_steps, plant.n_joints, envelope_every)
+    config = _config(plant, controllers, reference, uncertainty, n_samples, seed, chunk, t_final, dt, envelope_every)
+    if out is None and jax.process_count() > 1:
+        raise ValueError("a study over several processes needs an output folder (out) that all of them share")
+    store = _open_store(out, config, resume) if out is not None else None
+    _barrier("store open")
+
+    key = jax.random.PRNGKey(seed)
+    n_chunks = -(-n_samples // chunk)
+    mine = range(jax.process_index(), n_chunks, jax.process_count())
+    done = {k for k in mine if store is not None and _chunk_path(store, k).exists()}
+    in_memory = {}
+    start = time.perf_counter()
+    todo = [k for k in mine if k not in done]
+    bar = _progress(sum(min(chunk, n_samples - k * chunk) for k in todo), progress)
+    for k in todo:
+        lo, hi = k * chunk, min((k + 1) * chunk, n_samples)
+        idx = np.arange(lo, lo + chunk)  # a full chunk (one compiled shape); the tail is dropped
+        values, results = run_chunk(rollouts, uncertainty, plant, key, idx, devices)
+        values = {n: v[: hi - lo] for n, v in values.items()}
+        results = {c: {n: v[: hi - lo] for n, v in r.items()} for c, r in results.items()}
+        if store is not None:
+            _save_chunk(_chunk_path(store, k), idx[: hi - lo], values, results)
+        else:
+            in_memory[k] = (idx[: hi - lo], values, results)
+        bar.update(hi - lo)
+    bar.close()
+    n_run = sum(min(chunk, n_samples - k * chunk) for k in todo)
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        n_run = int(np.sum(multihost_utils.process_allgather(np.asarray(n_run))))  # also a barrier
+    wall = time.perf_counter() - start
+
+    chunks = [in_memory[k] if k in in_memory else _load_chunk(_chunk_path(store, k)) for k in range(n_chunks)]
+    values = {n: np.concatenate([c[1][n] for c in chunks]) for n in chunks[0][1]}
+    per_ctrl = {name: {m: np.concatenate([c[2][name][m] for c in chunks]) for m in chunks[0][2][name]}
+                for name in controllers}  # fmt: skip
+    n_devices = len(devices or jax.local_devices()) * jax.process_count()
+    summary = dict(
+        n_samples=int(n_samples), seed=int(seed), chunk=int(chunk), t_final=float(t_final), dt=float(dt),
+        wall_s=wall, trajectories_per_s=(n_run * len(controllers) / wall) if n_run else None,
+        samples_run=n_run, samples_resumed=n_samples - n_run,
+        devices=n_devices, processes=jax.process_count(), uncertainty=uncertainty.to_json(),
+        controllers={name: summarize(per_ctrl[name], values) for name in controllers},
+    )  # fmt: skip
+    t_env = np.arange(cfg.n_steps // envelope_every + 1) * envelope_every * cfg.dt
+    if store is not None and jax.process_index() == 0:
+        tmp = store / "summary.tmp"
+        tmp.write_text(json.dumps(summary, indent=1))
+        os.replace(tmp, store / "summary.json")
+    return MonteCarloResult(summary=summary, values=values, metrics=per_ctrl, t_envelope=t_env, out=store)
+
+
+def _barrier(name):
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(f"jaxhydro montecarlo: {name}")
+
+
+def _progress(total, enabled):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, unit="sample", disable=not enabled or jax.process_index() != 0, smoothing=0.3,
+                desc="montecarlo")  # fmt: skip
+
+
+def _stats(x) -> dict:
+    if x.size == 0:
+        return {k: None for k in ("mean", "std", "q05", "q50", "q95", "q99", "max")}
+    d = dict(mean=float(np.mean(x)), std=float(np.std(x)))
+    d.update({k: float(np.quantile(x, q)) for k, q in QUANTILES})
+    d["max"] = float(np.max(x))
+    return d
+
+
+def _sample_params(values, i) -> dict:
+    return {n: (v[i].tolist() if np.ndim(v[i]) else float(v[i])) for n, v in values.items()}
+
+
+def summarize(m: dict, values: dict) -> dict:
+    """Summary of one controller's per-sample metrics `m` (see `batch.metrics`)."""
+    status = m["status"]
+    ok = status == Status.FINISHED
+    worst_max, worst_rms = m["max_error"].max(axis=1), m["rms_error"].max(axis=1)
+    out = dict(
+        n_samples=int(status.size), n_finished=int(ok.sum()), n_failed=int((~ok).sum()),
+        failures={name: int((status == code).sum()) for code, name in FAILURES.items()},
+        n_chattering=int((m["chattering"] & ok).sum()),
+        worst_joint_max_error_rad=_stats(worst_max[ok]), worst_joint_rms_error_rad=_stats(worst_rms[ok]),
+        rms_error_rad_per_joint=[_stats(m["rms_error"][ok, j]) for j in range(m["rms_error"].shape[1])],
+        max_error_rad_per_joint=[_stats(m["max_error"][ok, j]) for j in range(m["max_error"].shape[1])],
+        rms_u_volt=_stats(m["rms_u"].max(axis=1)[ok]),
+        u_total_variation_volt=_stats(m["u_total_variation"].sum(axis=1)[ok]),
+        peak_load_pressure_pa=_stats(m["peak_load_pressure"].max(axis=1)[ok]),
+        time_at_valve_limit_s=_stats(m["time_at_limit"].max(axis=1)[ok]),
+    )  # fmt: skip
+    if ok.any():
+        i = int(np.flatnonzero(ok)[np.argmax(worst_max[ok])])
+        out["worst_sample"] = dict(index=i, worst_joint_max_error_rad=float(worst_max[i]),
+                                   worst_joint_rms_error_rad=float(worst_rms[i]), **_sample_params(values, i))  # fmt: skip
+    else:
+        out["worst_sample"] = None
+    return out
+
+
+def envelope(m: dict, quantiles=(0.05, 0.5, 0.95)) -> np.ndarray:
+    """(len(quantiles), S, N) quantiles of the tracking error over the finished samples."""
+    ok = m["status"] == Status.FINISHED
+    err = m["error"][ok].astype(float)
+    if not len(err):
+        return np.full((len(quantiles),) + m["error"].shape[1:], np.nan)
+    return np.quantile(err, quantiles, axis=0)

@@ -1,0 +1,143 @@
+"""The plant parameters a study may vary: every symbol `jaxhydro.default_plant` accepts.
+
+`nominal(plant, name)` reads a parameter's value off a plant and
+`apply(plant, values)` returns the plant with new values, as pure functions of
+pytrees: under `jax.vmap` over `values` they build a batch of plants.
+
+* payload (kg), U_max (V), g (m/s^2): scalars, one per sample;
+* actuator symbols (beta_e, Vt, Dm, Jm, Bm, Kt, G, Gn, n_g, Cd, w, rho, Ps,
+  Kv; MODEL.md 2): (N,) per joint; a scalar value applies to every joint;
+* arm symbols (d1, Izz1, m2, l2, lc2, m3, l3, lc3; MODEL.md 1): scalars of
+  the default anthropomorphic arm (`jaxhydro.anthropomorphic_arm`), rebuilt with
+  the new value so that coupled leaves follow (the rods' inertia m l^2 / 12).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..actuator import ACTUATOR_SYMBOLS
+from ..arm import anthropomorphic_arm
+from ..plant import ARM_SYMBOLS, Plant
+
+
+@dataclasses.dataclass(frozen=True)
+class Parameter:
+    """A variable of the plant: unit, physical range (lo, lo_open, hi) and kind."""
+
+    name: str
+    unit: str
+    lo: float | None
+    lo_open: bool
+    hi: float | None
+    kind: str  # "actuator" (per joint), "arm", "payload", "u_max", "g"
+
+    @property
+    def per_joint(self) -> bool:
+        return self.kind == "actuator"
+
+    def interval(self) -> str:
+        left = "-inf" if self.lo is None else f"{self.lo:g}"
+        right = "inf" if self.hi is None else f"{self.hi:g}"
+        return ("(" if self.lo_open or self.lo is None else "[") + left + ", " + right + ("]" if self.hi is not None else ")")
+
+    def physical(self, v) -> np.ndarray:
+        """Elementwise: is v inside the physical range?"""
+        v = np.asarray(v, dtype=float)
+        ok = np.isfinite(v)
+        if self.lo is not None:
+            ok &= (v > self.lo) if self.lo_open else (v >= self.lo)
+        if self.hi is not None:
+            ok &= v <= self.hi
+        return ok
+
+
+_ARM_UNITS = dict(d1="m", Izz1="kg m^2", m2="kg", l2="m", lc2="m", m3="kg", l3="m", lc3="m")
+
+PARAMETERS: dict[str, Parameter] = {
+    "payload": Parameter("payload", "kg", 0.0, False, None, "payload"),
+    **{k: Parameter(k, _ARM_UNITS[k], 0.0, False, None, "arm") for k in ARM_SYMBOLS},
+    **{k: Parameter(k, u, lo, lo_open, hi, "actuator") for k, (u, lo, lo_open, hi) in ACTUATOR_SYMBOLS.items()},
+    "U_max": Parameter("U_max", "V", 0.0, True, None, "u_max"),
+    "g": Parameter("g", "m/s^2", 0.0, False, None, "g"),
+}
+
+
+def get(name: str) -> Parameter:
+    if name not in PARAMETERS:
+        raise ValueError(f"unknown plant parameter {name!r}; the parameters are {sorted(PARAMETERS)}")
+    return PARAMETERS[name]
+
+
+def _arm_symbols(arm) -> dict:
+    """The anthropomorphic arm's symbols read off its leaves."""
+    return dict(
+        d1=arm.joint_origin[1, 2], Izz1=arm.link_inertia[0, 2, 2], m2=arm.link_mass[1], l2=arm.joint_origin[2, 0],
+        lc2=arm.link_com[1, 0], m3=arm.link_mass[2], l3=arm.tool[0], lc3=arm.link_com[2, 0],
+    )  # fmt: skip
+
+
+def check_plant(plant: Plant, names) -> None:
+    """Raise ValueError if `plant` cannot carry the parameters `names`."""
+    if not isinstance(plant, Plant):
+        raise TypeError(f"the nominal plant must be a jaxhydro.Plant, got {type(plant).__name__}")
+    for name in names:
+        get(name)
+    arm_names = [n for n in names if PARAMETERS[n].kind == "arm"]
+    if arm_names:
+        arm = plant.arm
+        rebuilt = anthropomorphic_arm(**_arm_symbols(arm), payload=arm.payload) if arm.n_joints == 3 else None
+        same = rebuilt is not None and all(
+            np.allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
+            for a, b in zip(jax.tree_util.tree_leaves(arm), jax.tree_util.tree_leaves(rebuilt))
+        )
+        if not same:
+            raise ValueError(
+                f"uncertainty on {arm_names}: these are symbols of the default anthropomorphic arm "
+                "(jaxhydro.default_plant); this plant's arm is another chain. Vary its leaves directly instead."
+            )
+    if "g" in names and not np.allclose(np.asarray(plant.gravity)[:2], 0.0):
+        raise ValueError("uncertainty on 'g' needs gravity along -z (as default_plant builds it)")
+
+
+def nominal(plant: Plant, name: str):
+    """The plant's value of `name`: (N,) for actuator symbols, () otherwise."""
+    kind = get(name).kind
+    if kind == "actuator":
+        return getattr(plant.actuators, name)
+    if kind == "arm":
+        return _arm_symbols(plant.arm)[name]
+    if kind == "payload":
+        return plant.arm.payload
+    if kind == "u_max":
+        return plant.u_max
+    return -plant.gravity[2]
+
+
+def apply(plant: Plant, values: dict) -> Plant:
+    """`plant` with the parameters in `values` (name -> value) replaced."""
+    arm = plant.arm
+    arm_kw = {k: v for k, v in values.items() if PARAMETERS[k].kind == "arm"}
+    if arm_kw:
+        arm = anthropomorphic_arm(**{**_arm_symbols(arm), **arm_kw}, payload=arm.payload)
+    if "payload" in values:
+        arm = eqx.tree_at(lambda a: a.payload, arm, jnp.asarray(values["payload"], dtype=arm.payload.dtype))
+    act = plant.actuators
+    act_kw = {k: v for k, v in values.items() if PARAMETERS[k].kind == "actuator"}
+    if act_kw:
+        n = plant.n_joints
+        names = list(act_kw)
+        new = [jnp.broadcast_to(jnp.asarray(act_kw[k], dtype=getattr(act, k).dtype), (n,)) for k in names]
+        act = eqx.tree_at(lambda a: [getattr(a, k) for k in names], act, new)
+    out = eqx.tree_at(lambda p: (p.arm, p.actuators), plant, (arm, act))
+    if "U_max" in values:
+        out = eqx.tree_at(lambda p: p.u_max, out, jnp.asarray(values["U_max"], dtype=plant.u_max.dtype))
+    if "g" in values:
+        g = jnp.asarray(values["g"], dtype=plant.gravity.dtype)
+        out = eqx.tree_at(lambda p: p.gravity, out, jnp.stack([jnp.zeros_like(g), jnp.zeros_like(g), -g]))
+    return out

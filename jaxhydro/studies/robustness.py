@@ -1,0 +1,123 @@
+"""The whole robustness study behind `jaxhydro montecarlo`: Monte Carlo, then the
+worst case by gradient and the sensitivity ranking, then the figures.
+
+Writes into `out` (besides the Monte Carlo's chunks): summary.json (with
+"worst_case" and "sensitivity" per controller studied by gradient),
+envelope.npz, fig_envelope.png, fig_hist_max_error.png,
+fig_error_vs_payload.png, fig_sensitivity_<controller>.png.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+
+import jax
+import numpy as np
+
+from .. import plotting
+from ..rollout import Status
+from . import montecarlo, worstcase
+
+
+def _params(values, i):
+    return {n: (np.asarray(v[i]).tolist() if np.ndim(v[i]) else float(v[i])) for n, v in values.items()}
+
+
+def gradient_studies(plant, controller, reference, uncertainty, mc: montecarlo.MonteCarloResult, name: str, *,
+                     starts=4, steps=20, learning_rate=0.05, sensitivity_batch=32, objective="max",
+                     progress=True, log=print) -> dict:  # fmt: skip
+    """Worst case from the `starts` worst Monte Carlo samples of controller `name`, and the
+    sensitivity ranking over `sensitivity_batch` finished samples."""
+    m = mc.metrics[name]
+    cfg = mc.summary
+    ro = worstcase.gradient_rollout(plant, controller, reference, uncertainty, cfg["t_final"], cfg["dt"])
+    ok = m["status"] == Status.FINISHED
+    score = (m["max_error"] if objective == "max" else m["rms_error"]).max(axis=1)
+    order = np.flatnonzero(ok)[np.argsort(-score[ok])]
+    draws = uncertainty.draws_of(mc.values, plant)
+    out = {}
+    if starts and order.size:
+        pick = order[:starts]
+        log(f"  worst case by gradient ({name}): {pick.size} starts x {steps} steps")
+        wc = worstcase.worst_case(ro, uncertainty, {n: v[pick] for n, v in draws.items()}, objective=objective,
+                                  steps=steps, learning_rate=learning_rate, progress=progress)  # fmt: skip
+        best = int(np.argmax(wc["objective"]))
+        out["worst_case"] = dict(
+            objective=f"worst_joint_{objective}_error_rad", found=float(wc["objective"][best]),
+            worst_sampled=float(score[order[0]]), found_parameters=_params(wc["values"], best),
+            worst_sampled_parameters=_params(mc.values, int(order[0])), start_samples=pick.tolist(),
+            per_start=wc["objective"].tolist(), gradient_evaluations=wc["gradient_evaluations"],
+            rollouts=wc["rollouts"], wall_s=wc["wall_s"], steps=steps, learning_rate=learning_rate,
+        )  # fmt: skip
+    if sensitivity_batch and ok.any():
+        pick = np.flatnonzero(ok)[:sensitivity_batch]
+        log(f"  sensitivity of the mean RMS error ({name}): one gradient over {pick.size} samples")
+        out["sensitivity"] = worstcase.sensitivity(ro, uncertainty, {n: v[pick] for n, v in draws.items()})
+    return out
+
+
+def figures(mc: montecarlo.MonteCarloResult, out: pathlib.Path, gradient: dict) -> list[pathlib.Path]:
+    ok = {c: m["status"] == Status.FINISHED for c, m in mc.metrics.items()}
+    bands = {c: montecarlo.envelope(m) for c, m in mc.metrics.items()}
+    np.savez(out / "envelope.npz", t=mc.t_envelope, **{f"{c}/q05_q50_q95": b for c, b in bands.items()})
+    paths = [out / "fig_envelope.png", out / "fig_hist_max_error.png"]
+    plotting.error_envelopes(mc.t_envelope, bands, paths[0],
+                             f"Tracking error over {mc.summary['n_samples']} sampled plants")  # fmt: skip
+    worst = {c: m["max_error"].max(axis=1)[ok[c]] for c, m in mc.metrics.items()}
+    plotting.histograms(worst, paths[1], title="Worst-joint max error per sample")
+    if "payload" in mc.values:
+        paths.append(out / "fig_error_vs_payload.png")
+        points = {c: (mc.values["payload"][ok[c]], v) for c, v in worst.items()}
+        plotting.scatter(points, paths[-1], title="Worst-joint max error against payload")
+    for c, g in gradient.items():
+        rows = g.get("sensitivity")
+        if rows:
+            paths.append(out / f"fig_sensitivity_{c}.png")
+            labels = [r["parameter"] + (f"[{r['joint']}]" if r["joint"] else "") for r in rows]
+            plotting.bars(labels, [r["effect_rad"] for r in rows], paths[-1],
+                          title=f"{c}: sensitivity of the mean worst-joint RMS error")  # fmt: skip
+    return paths
+
+
+def run(plant, controllers: dict, reference, uncertainty, n_samples, *, out, gradient_for=("pismc",),
+        starts=4, steps=20, learning_rate=0.05, sensitivity_batch=32, log=print, progress=True, **mc_kw) -> dict:  # fmt: skip
+    """Monte Carlo into `out`, gradient studies for the controllers in `gradient_for`, figures.
+    Returns the summary (also written to out/summary.json)."""
+    mc = montecarlo.monte_carlo(plant, controllers, reference, uncertainty, n_samples, out=out, progress=progress,
+                                **mc_kw)  # fmt: skip
+    out = pathlib.Path(out)
+    gradient = {}
+    if jax.process_index() == 0:
+        for c in gradient_for:
+            if c in controllers:
+                gradient[c] = gradient_studies(plant, controllers[c], reference, uncertainty, mc, c, starts=starts,
+                                               steps=steps, learning_rate=learning_rate,
+                                               sensitivity_batch=sensitivity_batch, progress=progress, log=log)  # fmt: skip
+                mc.summary["controllers"][c].update(gradient[c])
+        mc.summary["figures"] = [p.name for p in figures(mc, out, gradient)]
+        tmp = out / "summary.tmp"
+        tmp.write_text(json.dumps(mc.summary, indent=1))
+        os.replace(tmp, out / "summary.json")
+    return mc.summary
+
+
+def table(summary: dict) -> str:
+    """A short terminal table of a summary."""
+    head = f"{'controller':<10}{'finished':>9}{'failed':>7}{'chatter':>8}{'max err median':>16}{'q99':>9}{'max':>9}" \
+           f"{'rms err median':>16}   (mrad)"  # fmt: skip
+    lines = [head, "-" * len(head)]
+    for c, s in summary["controllers"].items():
+        mx, rms = s["worst_joint_max_error_rad"], s["worst_joint_rms_error_rad"]
+        f = lambda v: f"{1e3 * v:.3f}" if v is not None else "-"
+        lines.append(f"{c:<10}{s['n_finished']:>9}{s['n_failed']:>7}{s['n_chattering']:>8}{f(mx['q50']):>16}"
+                     f"{f(mx['q99']):>9}{f(mx['max']):>9}{f(rms['q50']):>16}")  # fmt: skip
+        wc = s.get("worst_case")
+        if wc:
+            lines.append(f"{'':<10}worst case by gradient: {1e3 * wc['found']:.3f} mrad ({wc['rollouts']} rollouts) "
+                         f"against the worst sample's {1e3 * wc['worst_sampled']:.3f} mrad")  # fmt: skip
+    tps = summary.get("trajectories_per_s")
+    lines.append(f"{summary['n_samples']} samples, {summary['wall_s']:.1f} s, "
+                 f"{tps:.0f} trajectories/s" if tps else f"{summary['n_samples']} samples (all resumed from disk)")  # fmt: skip
+    return "\n".join(lines)

@@ -1,0 +1,315 @@
+"""Declarative parameter uncertainty: which plant parameters vary, and how.
+
+    unc = jh.Uncertainty(
+        payload=jh.Uniform(0.0, 10.0),                        # kg, absolute
+        beta_e=jh.Uniform(0.9, 1.1, relative=True),           # factor on the nominal
+        Kt=jh.Normal(1.0, 0.05, relative=True, per_joint=True),
+    )
+    unc = jh.Uncertainty.from_json({"payload": {"dist": "uniform", "low": 0, "high": 10}, ...})
+
+Any parameter of `jaxhydro.studies.parameters.PARAMETERS` (what `default_plant`
+accepts) may vary. `relative=True` draws a factor on the nominal plant's value;
+`per_joint=True` (actuator symbols only) draws one value per joint, else one
+value per sample shared by every joint.
+
+Sampling is by sample index: sample i of parameter p uses the key
+fold_in(fold_in(key, i), id(p)), so a sample's values do not depend on the chunk
+it is drawn in, nor on the other parameters, and the same seed gives the same
+samples. Values outside a parameter's physical range (a negative mass from a
+wide normal) are not clipped: the study rejects the sample (counts it and
+does not simulate it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import pathlib
+import zlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import parameters
+
+SUPPORT_SIGMAS = 3.0  # the support of a normal (log-normal): mean (median) +- 3 sigma
+
+
+def _number(dist, field, v) -> float:
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"{dist}: {field} must be a number, got {v!r}") from None
+    if not math.isfinite(f):
+        raise ValueError(f"{dist}: {field} must be finite, got {v!r}")
+    return f
+
+
+@dataclasses.dataclass(frozen=True)
+class Distribution:
+    relative: bool = False
+    per_joint: bool = False
+
+    kind = ""  # the JSON "dist" name
+
+    def draw(self, key, shape):
+        """Samples in the distribution's own units (a factor when relative)."""
+        raise NotImplementedError
+
+    def support(self) -> tuple[float, float]:
+        """The box a worst-case search stays in (own units)."""
+        raise NotImplementedError
+
+    def spread(self) -> float:
+        """Standard deviation (own units)."""
+        raise NotImplementedError
+
+    def to_json(self) -> dict:
+        d = {"dist": self.kind}
+        d.update({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
+        return d
+
+
+@dataclasses.dataclass(frozen=True)
+class Uniform(Distribution):
+    """Uniform on [low, high]."""
+
+    low: float = 0.0
+    high: float = 1.0
+    kind = "uniform"
+
+    def __init__(self, low, high, relative=False, per_joint=False):
+        object.__setattr__(self, "low", _number("uniform", "low", low))
+        object.__setattr__(self, "high", _number("uniform", "high", high))
+        object.__setattr__(self, "relative", bool(relative))
+        object.__setattr__(self, "per_joint", bool(per_joint))
+        if not self.low < self.high:
+            raise ValueError(f"uniform: low must be < high, got low={self.low:g}, high={self.high:g}")
+
+    def draw(self, key, shape):
+        return jax.random.uniform(key, shape, minval=self.low, maxval=self.high)
+
+    def support(self):
+        return self.low, self.high
+
+    def spread(self):
+        return (self.high - self.low) / math.sqrt(12.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class Normal(Distribution):
+    """Normal with mean and standard deviation std (>= 0)."""
+
+    mean: float = 0.0
+    std: float = 1.0
+    kind = "normal"
+
+    def __init__(self, mean, std, relative=False, per_joint=False):
+        object.__setattr__(self, "mean", _number("normal", "mean", mean))
+        object.__setattr__(self, "std", _number("normal", "std", std))
+        object.__setattr__(self, "relative", bool(relative))
+        object.__setattr__(self, "per_joint", bool(per_joint))
+        if self.std < 0:
+            raise ValueError(f"normal: std must be >= 0, got {self.std:g}")
+
+    def draw(self, key, shape):
+        return self.mean + self.std * jax.random.normal(key, shape)
+
+    def support(self):
+        return self.mean - SUPPORT_SIGMAS * self.std, self.mean + SUPPORT_SIGMAS * self.std
+
+    def spread(self):
+        return self.std
+
+
+@dataclasses.dataclass(frozen=True)
+class LogNormal(Distribution):
+    """median * exp(sigma Z), Z standard normal (sigma >= 0: the std of the log)."""
+
+    median: float = 1.0
+    sigma: float = 0.1
+    kind = "lognormal"
+
+    def __init__(self, median, sigma, relative=False, per_joint=False):
+        object.__setattr__(self, "median", _number("lognormal", "median", median))
+        object.__setattr__(self, "sigma", _number("lognormal", "sigma", sigma))
+        object.__setattr__(self, "relative", bool(relative))
+        object.__setattr__(self, "per_joint", bool(per_joint))
+        if not self.median > 0:
+            raise ValueError(f"lognormal: median must be > 0, got {self.median:g}")
+        if self.sigma < 0:
+            raise ValueError(f"lognormal: sigma must be >= 0, got {self.sigma:g}")
+
+    def draw(self, key, shape):
+        return self.median * jnp.exp(self.sigma * jax.random.normal(key, shape))
+
+    def support(self):
+        s = SUPPORT_SIGMAS * self.sigma
+        return self.median * math.exp(-s), self.median * math.exp(s)
+
+    def spread(self):
+        s2 = self.sigma**2
+        return self.median * math.exp(s2 / 2) * math.sqrt(math.expm1(s2))
+
+
+DISTRIBUTIONS = {d.kind: d for d in (Uniform, Normal, LogNormal)}
+
+
+def distribution_from_json(name: str, spec) -> Distribution:
+    if not isinstance(spec, dict):
+        raise ValueError(f"uncertainty[{name!r}] must be an object like {{'dist': 'uniform', ...}}, got {spec!r}")
+    kind = spec.get("dist")
+    if kind not in DISTRIBUTIONS:
+        raise ValueError(f"uncertainty[{name!r}]: unknown distribution {kind!r}; known: {sorted(DISTRIBUTIONS)}")
+    cls = DISTRIBUTIONS[kind]
+    fields = [f.name for f in dataclasses.fields(cls)]
+    extra = set(spec) - set(fields) - {"dist"}
+    if extra:
+        raise ValueError(f"uncertainty[{name!r}]: unknown key(s) {sorted(extra)} for {kind!r}; allowed: {fields}")
+    required = [f for f in fields if f not in ("relative", "per_joint")]
+    missing = [f for f in required if f not in spec]
+    if missing:
+        raise ValueError(f"uncertainty[{name!r}]: {kind!r} needs {required}, missing {missing}")
+    try:
+        return cls(**{k: v for k, v in spec.items() if k != "dist"})
+    except ValueError as exc:
+        raise ValueError(f"uncertainty[{name!r}]: {exc}") from None
+
+
+class Uncertainty:
+    """A set of independent parameter distributions: name -> `Distribution`."""
+
+    def __init__(self, dists: dict | None = None, **kw):
+        dists = dict(dists or {}, **kw)
+        if not dists:
+            raise ValueError("an Uncertainty needs at least one parameter")
+        for name, d in dists.items():
+            p = parameters.get(name)
+            if not isinstance(d, Distribution):
+                raise TypeError(f"uncertainty[{name!r}] must be a Uniform, Normal or LogNormal, got {d!r}")
+            if d.per_joint and not p.per_joint:
+                raise ValueError(f"uncertainty[{name!r}]: per_joint applies to actuator symbols only, not {name!r}")
+        self.dists = dict(sorted(dists.items()))
+
+    @classmethod
+    def paper_default(cls) -> "Uncertainty":
+        """Payload uniform 0-10 kg; beta_e, Kt, Vt, Bm, Ps one factor per sample, uniform 0.9-1.1."""
+        rel = {k: Uniform(0.9, 1.1, relative=True) for k in ("beta_e", "Kt", "Vt", "Bm", "Ps")}
+        return cls(payload=Uniform(0.0, 10.0), **rel)
+
+    @classmethod
+    def from_json(cls, spec) -> "Uncertainty":
+        """From a dict, a JSON string or a path to a JSON file (the CLI's --uncertainty)."""
+        if isinstance(spec, (str, pathlib.Path)) and not str(spec).lstrip().startswith("{"):
+            path = pathlib.Path(spec)
+            if not path.is_file():
+                raise ValueError(f"uncertainty file {str(path)!r} does not exist")
+            spec = path.read_text()
+        if isinstance(spec, str):
+            try:
+                spec = json.loads(spec)
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"uncertainty: not valid JSON ({exc})") from None
+        if not isinstance(spec, dict):
+            raise ValueError(f"uncertainty must be a JSON object name -> distribution, got {type(spec).__name__}")
+        for name in spec:
+            parameters.get(name)
+        return cls({name: distribution_from_json(name, d) for name, d in spec.items()})
+
+    def to_json(self) -> dict:
+        return {name: d.to_json() for name, d in self.dists.items()}
+
+    @property
+    def names(self) -> list[str]:
+        return list(self.dists)
+
+    def __repr__(self):
+        return f"Uncertainty({self.to_json()})"
+
+    def __eq__(self, other):
+        return isinstance(other, Uncertainty) and self.to_json() == other.to_json()
+
+    # --- in the plant's units --------------------------------------------------
+    def draws(self, key, indices, plant) -> dict[str, np.ndarray]:
+        """The distributions' own variables for samples `indices` (K,): (K, N) for
+        per_joint parameters, (K,) for the others (a factor where relative)."""
+        parameters.check_plant(plant, self.names)
+        idx = jnp.asarray(np.asarray(indices, dtype=np.uint32))
+        out = {}
+        for name, d in self.dists.items():
+            nom = np.asarray(parameters.nominal(plant, name), dtype=float)
+            shape = nom.shape if d.per_joint else ()
+            pid = zlib.crc32(name.encode()) & 0x7FFFFFFF
+            draws = jax.vmap(lambda i: d.draw(jax.random.fold_in(jax.random.fold_in(key, i), pid), shape))(idx)
+            out[name] = np.asarray(draws, dtype=float)
+        return out
+
+    def values(self, draws: dict, plant) -> dict:
+        """Parameter values in the plant's units from the draws (traceable): (..., N) for
+        actuator symbols (a shared draw broadcast over the joints), (...) otherwise."""
+        out = {}
+        for name, d in self.dists.items():
+            nom = jnp.asarray(parameters.nominal(plant, name))
+            x = jnp.asarray(draws[name])
+            if nom.ndim and not d.per_joint:
+                x = x[..., None]
+            out[name] = x * nom if d.relative else jnp.broadcast_to(x, jnp.broadcast_shapes(x.shape, nom.shape))
+        return out
+
+    def sample(self, key, indices, plant) -> dict[str, np.ndarray]:
+        """Values of samples `indices` (K,), in the plant's units: (K, N) for actuator
+        symbols, (K,) for the others."""
+        return {n: np.asarray(v) for n, v in self.values(self.draws(key, indices, plant), plant).items()}
+
+    def draws_of(self, values: dict, plant) -> dict[str, np.ndarray]:
+        """The inverse of `values` (for samples read back from disk)."""
+        out = {}
+        for name, d in self.dists.items():
+            v = np.asarray(values[name], dtype=float)
+            nom = np.asarray(parameters.nominal(plant, name), dtype=float)
+            x = v / nom if d.relative else v
+            out[name] = x[..., 0] if nom.ndim and not d.per_joint else x
+        return out
+
+    def physical(self, values: dict) -> np.ndarray:
+        """(K,) bool: every value of the sample inside its parameter's physical range."""
+        ok = None
+        for name, v in values.items():
+            good = parameters.get(name).physical(v)
+            good = good.reshape(good.shape[0], -1).all(axis=1)
+            ok = good if ok is None else ok & good
+        return ok
+
+    def draw_box(self, plant) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """(lo, hi) per parameter in draw units: the distribution's support (a uniform's
+        box, SUPPORT_SIGMAS sigma of a normal), inside the physical range."""
+        out = {}
+        for name, d in self.dists.items():
+            p = parameters.get(name)
+            lo, hi = d.support()
+            nom = np.asarray(parameters.nominal(plant, name), dtype=float)
+            scale = nom if d.relative else np.ones_like(nom)
+            shared = not d.per_joint  # one draw for every joint: the tightest joint bounds it
+            # the physical range in draw units (every parameter's nominal is > 0 where relative)
+            if p.lo is not None:
+                b = p.lo / scale * (1 + 1e-9) + (1e-12 if p.lo_open else 0.0)
+                lo = np.maximum(lo, np.max(b) if shared else b)
+            if p.hi is not None:
+                b = p.hi / scale
+                hi = np.minimum(hi, np.min(b) if shared else b)
+            shape = np.shape(nom) if d.per_joint else ()
+            out[name] = (np.broadcast_to(lo, shape).astype(float), np.broadcast_to(hi, shape).astype(float))
+        return out
+
+    def support(self, plant) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """(lo, hi) per parameter in the plant's units (see `draw_box`)."""
+        box = self.draw_box(plant)
+        lo = self.values({n: b[0] for n, b in box.items()}, plant)
+        hi = self.values({n: b[1] for n, b in box.items()}, plant)
+        return {n: (np.asarray(lo[n]), np.asarray(hi[n])) for n in box}
+
+    def spread(self) -> dict[str, float]:
+        """Standard deviation per parameter in draw units."""
+        return {name: d.spread() for name, d in self.dists.items()}

@@ -1,0 +1,189 @@
+"""The worst plant by gradient, and the sensitivity of the mean error to each parameter.
+
+Both differentiate the closed loop (reverse mode, checkpointed: memory
+sublinear in the horizon) with respect to the uncertain parameters, expressed
+in their distributions' own variables (`Uncertainty.draws`: a factor where
+relative). One compiled function serves both (`errors_and_gradients`: the
+worst-joint max and RMS errors of each sample and their gradients), so a study
+compiles one backward pass.
+
+* `worst_case`: projected gradient ascent (optax adam) from a few starting
+  samples, on the box of each distribution's support (a uniform's [low, high],
+  `SUPPORT_SIGMAS` sigma of a normal) inside the physical range, maximising the
+  worst-joint max (or RMS) tracking error. Coordinates are scaled to [0, 1] on
+  the box, so one learning rate serves every parameter.
+* `sensitivity`: d(mean over samples of the worst-joint RMS error) / d(shift of
+  parameter p applied to every sample), times p's standard deviation: the
+  change in mean RMS error for a one-sigma shift.
+"""
+
+from __future__ import annotations
+
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ..rollout import Status
+from .batch import SampleRollout
+
+OBJECTIVES = ("max", "rms")  # index 0 and 1 of errors_and_gradients' outputs
+
+
+def gradient_rollout(plant, controller, reference, uncertainty, t_final=3.0, dt=1e-3) -> SampleRollout:
+    """A `SampleRollout` for gradients: checkpointed, nothing saved along the way."""
+    n_steps = int(round(t_final / dt))
+    return SampleRollout.build(plant, controller, reference, uncertainty, t_final, dt, save_every=n_steps,
+                               checkpoint=True)  # fmt: skip
+
+
+@eqx.filter_jit
+def errors_and_gradients(rollout: SampleRollout, uncertainty_values, draws: dict, weights):
+    """For each sample of `draws` (name -> (K, ...)): errors (K, 2) = worst-joint (max, RMS)
+    error (rad), ok (K,) finished, and grads name -> (K, ...) of weights . errors
+    (weights (2,) traced: one compiled program serves both objectives)."""
+
+    def per_sample(d):
+        r = rollout(uncertainty_values(d))
+        s = r.summary
+        errs = jnp.stack([jnp.max(s.max_error), jnp.max(s.rms_error)])
+        return weights @ errs, (errs, r.status == Status.FINISHED)
+
+    def one(d):
+        grads, (errs, ok) = jax.grad(per_sample, has_aux=True)(d)
+        return errs, ok, grads
+
+    return jax.vmap(one)(draws)
+
+
+class _Values(eqx.Module):
+    """draws -> parameter values (a pytree, so the jitted function sees the plant's arrays)."""
+
+    uncertainty: object = eqx.field(static=True)
+    plant: object
+
+    def __call__(self, d):
+        return self.uncertainty.values(d, self.plant)
+
+
+def _evaluate(rollout, uncertainty, draws, objective):
+    weights = np.eye(2)[OBJECTIVES.index(objective)]
+    out = errors_and_gradients(rollout, _Values(_Hashable(uncertainty), rollout.plant), draws, weights)
+    return jax.device_get(out)
+
+
+class _Hashable:
+    """An Uncertainty as a static (hashable) field."""
+
+    def __init__(self, unc):
+        self.unc = unc
+        self.key = repr(unc.to_json())
+
+    def __hash__(self):
+        return hash(self.key)
+
+    def __eq__(self, other):
+        return isinstance(other, _Hashable) and self.key == other.key
+
+    def values(self, d, plant):
+        return self.unc.values(d, plant)
+
+
+def worst_case(rollout: SampleRollout, uncertainty, start_draws: dict, *, objective: str = "max", steps: int = 20,
+               learning_rate: float = 0.05, progress: bool = False) -> dict:  # fmt: skip
+    """Projected gradient ascent of the worst-joint error from each start (K samples).
+
+    start_draws: name -> (K, ...) draws (e.g. the worst Monte Carlo samples).
+    Returns {"draws": best draws per start, "values": best parameter values,
+    "objective": (K,) best worst-joint error (rad), "history": (steps + 1, K),
+    "gradient_evaluations", "rollouts" (each a forward and a backward pass),
+    "wall_s"}. A start whose run fails keeps its best finished point.
+    """
+    if objective not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
+    if not isinstance(steps, (int, np.integer)) or steps < 1:
+        raise ValueError(f"steps must be an integer >= 1, got {steps!r}")
+    which = OBJECTIVES.index(objective)
+    plant = rollout.plant
+    box = uncertainty.draw_box(plant)
+    lo = {n: np.asarray(b[0]) for n, b in box.items()}
+    width = {n: np.asarray(b[1] - b[0]) for n, b in box.items()}
+    s = {n: np.clip((np.asarray(start_draws[n]) - lo[n]) / width[n], 0.0, 1.0) for n in box}
+    opt = optax.adam(learning_rate)
+    state = opt.init(s)
+    start = time.perf_counter()
+    k = len(next(iter(start_draws.values())))
+    best_val, best_s, history = np.full(k, -np.inf), {n: v.copy() for n, v in s.items()}, []
+
+    from tqdm.auto import tqdm
+
+    for it in tqdm(range(steps + 1), desc="worst case", disable=not progress):
+        errs, ok, grads = _evaluate(rollout, uncertainty, {n: lo[n] + width[n] * s[n] for n in s}, objective)
+        worst = errs[:, which]
+        ok = ok & np.isfinite(worst)
+        better = ok & (worst > best_val)
+        best_val[better] = worst[better]
+        for n in s:
+            best_s[n][better] = s[n][better]
+        history.append(np.where(ok, worst, np.nan))
+        if it == steps:
+            break
+        # ascent: minimise -error; a failed start gets no push
+        g = {n: -np.where(ok.reshape((-1,) + (1,) * (grads[n].ndim - 1)), grads[n], 0.0) * width[n]
+             for n in s}  # fmt: skip
+        updates, state = opt.update(g, state, s)
+        s = {n: np.clip(np.asarray(v), 0.0, 1.0) for n, v in optax.apply_updates(s, updates).items()}
+    draws = {n: lo[n] + width[n] * best_s[n] for n in best_s}
+    return dict(
+        draws=draws, values={n: np.asarray(v) for n, v in uncertainty.values(draws, plant).items()},
+        objective=best_val, history=np.array(history), gradient_evaluations=k * (steps + 1),
+        rollouts=k * (steps + 1), wall_s=time.perf_counter() - start,
+    )  # fmt: skip
+
+
+def _evaluate_in_batches(rollout, uncertainty, draws, objective, batch):
+    """`_evaluate` over `draws` (K samples) `batch` at a time (one compiled shape; the last
+    batch padded with its last sample). Returns (errs, ok, grads) for the K samples."""
+    k = len(next(iter(draws.values())))
+    batch = batch or k
+    parts = []
+    for lo in range(0, k, batch):
+        part = {n: np.asarray(v[lo: lo + batch]) for n, v in draws.items()}
+        m = len(next(iter(part.values())))
+        if m < batch:
+            part = {n: np.concatenate([v, np.repeat(v[-1:], batch - m, 0)]) for n, v in part.items()}
+        parts.append(jax.tree_util.tree_map(lambda a: a[:m], _evaluate(rollout, uncertainty, part, objective)))
+    return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)
+
+
+def sensitivity(rollout: SampleRollout, uncertainty, draws: dict, batch: int | None = None) -> list[dict]:
+    """Ranked sensitivities of the mean worst-joint RMS error (rad) over the samples `draws`
+    (name -> (K, ...)) to a common shift of each parameter's draw, times its standard
+    deviation. Evaluated `batch` samples at a time (the compiled shape), by default all
+    at once. Rows: {"parameter", "joint" (1-based, or None for a shared draw),
+    "gradient" (rad per draw unit), "spread", "effect_rad" = gradient x spread},
+    largest |effect| first. Failed samples are left out of the mean."""
+    _, ok, grads = _evaluate_in_batches(rollout, uncertainty, draws, "rms", batch)
+    count = max(int(ok.sum()), 1)
+    mask = lambda v: np.where(ok.reshape((-1,) + (1,) * (v.ndim - 1)), v, 0.0)
+    grad = {n: np.sum(mask(v), axis=0) / count for n, v in grads.items()}
+    spread = uncertainty.spread()
+    rows = []
+    for n, g in grad.items():
+        for j, gj in enumerate(np.atleast_1d(g)):
+            rows.append(dict(parameter=n, joint=j + 1 if np.ndim(g) else None, gradient=float(gj),
+                             spread=float(spread[n]), effect_rad=float(gj * spread[n])))  # fmt: skip
+    rows.sort(key=lambda r: -abs(r["effect_rad"]))
+    return rows
+
+
+def mean_rms(rollout: SampleRollout, uncertainty, draws: dict, shift: dict, batch: int | None = None) -> float:
+    """The mean worst-joint RMS error over `draws` shifted by `shift`: what `sensitivity`
+    differentiates, for checks by finite differences (the errors of the same compiled
+    program; its gradient output is not used)."""
+    shifted = {n: np.asarray(v) + np.asarray(shift.get(n, 0.0)) for n, v in draws.items()}
+    errs, ok, _ = _evaluate_in_batches(rollout, uncertainty, shifted, "rms", batch)
+    return float(errs[ok, 1].mean())

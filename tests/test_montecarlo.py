@@ -1,0 +1,196 @@
+"""Monte Carlo studies: reproducibility, chunking, failures, resume after a kill, two
+processes, and the gradient studies (short horizons: the physics bars are benchmarks)."""
+
+import json
+import os
+import pathlib
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import pytest
+
+import jaxhydro as jh
+from jaxhydro.reproduce import PAPER_MOTION
+from jaxhydro.studies import Normal, Uncertainty, Uniform, gains, monte_carlo, montecarlo, worstcase
+
+T_SHORT = 0.2
+REF = jh.CycloidalReference(**PAPER_MOTION)
+
+
+@pytest.fixture(scope="module")
+def pismc(plant0):
+    return {"pismc": gains.design("pismc", plant0, REF)}
+
+
+def _assert_metrics_equal(a, b, rtol):
+    assert a.keys() == b.keys()
+    for n in a:
+        if a[n].dtype.kind in "biu":
+            np.testing.assert_array_equal(a[n], b[n], err_msg=n)
+        else:
+            np.testing.assert_allclose(a[n], b[n], rtol=rtol, atol=1e-300, err_msg=n)
+
+
+def test_same_seed_same_results_and_chunking_does_not_matter(plant0, pismc):
+    unc = Uncertainty.paper_default()
+    kw = dict(t_final=T_SHORT, progress=False, seed=3)
+    a = monte_carlo(plant0, pismc, REF, unc, 10, chunk=4, **kw)  # 3 chunks, the last one padded
+    b = monte_carlo(plant0, pismc, REF, unc, 10, chunk=4, **kw)
+    c = monte_carlo(plant0, pismc, REF, unc, 10, chunk=10, **kw)
+    for n in a.values:
+        np.testing.assert_array_equal(a.values[n], b.values[n])
+        np.testing.assert_array_equal(a.values[n], c.values[n])
+    _assert_metrics_equal(a.metrics["pismc"], b.metrics["pismc"], rtol=0)  # bitwise on one machine
+    _assert_metrics_equal(a.metrics["pismc"], c.metrics["pismc"], rtol=1e-12)
+    assert a.summary["controllers"] == b.summary["controllers"]
+    s = a.summary["controllers"]["pismc"]
+    assert s["n_finished"] == 10 and s["n_failed"] == 0
+    worst = a.metrics["pismc"]["max_error"].max(axis=1)
+    assert s["worst_joint_max_error_rad"]["max"] == worst.max()
+    assert s["worst_sample"]["payload"] == a.values["payload"][np.argmax(worst)]
+
+
+def test_failed_and_rejected_samples_are_counted_and_left_out(plant0, pismc):
+    # payload from a wide normal: negative ones are rejected (not clipped); Ps far below
+    # nominal: |P_L| beyond the supply
+    unc = Uncertainty(payload=Normal(3.0, 4.0), Ps=Uniform(0.01, 1.0, relative=True))
+    r = monte_carlo(plant0, pismc, REF, unc, 16, chunk=16, t_final=T_SHORT, progress=False)
+    m, s = r.metrics["pismc"], r.summary["controllers"]["pismc"]
+    status = m["status"]
+    rejected = r.values["payload"] < 0
+    np.testing.assert_array_equal(status == montecarlo.REJECTED, rejected)
+    assert rejected.any() and (status == jh.Status.OVERPRESSURE).any() and (status == jh.Status.FINISHED).any()
+    assert s["failures"]["rejected"] == rejected.sum()
+    assert s["failures"]["overpressure"] == (status == jh.Status.OVERPRESSURE).sum()
+    assert s["n_failed"] == sum(s["failures"].values()) == (status != 0).sum()
+    ok = status == 0
+    worst = m["max_error"].max(axis=1)
+    assert s["worst_joint_max_error_rad"]["mean"] == pytest.approx(worst[ok].mean(), rel=1e-12)
+    assert s["worst_joint_max_error_rad"]["q95"] == pytest.approx(np.quantile(worst[ok], 0.95), rel=1e-12)
+    assert np.isfinite(list(s["worst_joint_rms_error_rad"].values())).all()
+
+
+def test_bad_settings_fail_before_compiling(plant0, pismc, tmp_path):
+    unc = Uncertainty.paper_default()
+    with pytest.raises(ValueError, match="n_samples must be an integer >= 1"):
+        monte_carlo(plant0, pismc, REF, unc, 0)
+    with pytest.raises(ValueError, match="chunk=100000000 needs about .* use a chunk <="):
+        monte_carlo(plant0, pismc, REF, unc, 10, chunk=100_000_000)
+    with pytest.raises(TypeError, match="uncertainty must be a jaxhydro.Uncertainty"):
+        monte_carlo(plant0, pismc, REF, {"payload": 1}, 10)
+
+
+# --- the command line: a real kill, resume, refusals, two processes ------------------
+N, CHUNK, T_CLI = 48, 4, 1.0
+CLI = [sys.executable, "-m", "jaxhydro.cli", "montecarlo", "--samples", str(N), "--chunk", str(CHUNK),
+       "--controllers", "pismc", "--gradient-for", "none", "--t-final", str(T_CLI), "--quiet"]  # fmt: skip
+
+
+def _env(devices):
+    return {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
+
+
+def _chunks(out):
+    return sorted((out / "chunks").glob("chunk_*[0-9].npz"))
+
+
+def _per_sample(out):
+    parts = [montecarlo._load_chunk(p)[2]["pismc"] for p in _chunks(out)]
+    return {n: np.concatenate([p[n] for p in parts]) for n in parts[0]}
+
+
+@pytest.fixture(scope="module")
+def in_process(plant0, pismc):
+    """The same study in this process, on one device."""
+    return monte_carlo(plant0, pismc, REF, Uncertainty.paper_default(), N, chunk=CHUNK, t_final=T_CLI, progress=False)
+
+
+def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path, plant0, pismc, in_process):
+    out = tmp_path / "mc"
+    proc = subprocess.Popen(CLI + ["--out", str(out)], env=_env(2), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 120
+    while not _chunks(out) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done = _chunks(out)
+    assert 1 <= len(done) < N // CHUNK, f"the kill should land mid-run ({len(done)} chunks on disk)"
+    before = {p.name: p.stat().st_mtime_ns for p in done}
+
+    # the CLI's study, resumed through the API (on one device, where the killed run had two);
+    # refusals first: they leave everything on disk as it was
+    unc, kw = Uncertainty.paper_default(), dict(chunk=CHUNK, t_final=T_CLI, progress=False, out=out)
+    with pytest.raises(ValueError, match="already holds a study"):
+        monte_carlo(plant0, pismc, REF, unc, N, **kw)
+    with pytest.raises(ValueError, match=r"other settings \(seed differ\)"):
+        monte_carlo(plant0, pismc, REF, unc, N, seed=1, resume=True, **kw)
+    with pytest.raises(ValueError, match=r"other settings \(n_samples, uncertainty differ\)"):
+        monte_carlo(plant0, pismc, REF, Uncertainty(payload=Uniform(0, 5)), N + 1, resume=True, **kw)
+    assert {p.name: p.stat().st_mtime_ns for p in _chunks(out)} == before
+    resumed = monte_carlo(plant0, pismc, REF, unc, N, resume=True, **kw)
+    assert {p.name: p.stat().st_mtime_ns for p in done} == before  # finished chunks were not recomputed
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["samples_resumed"] == len(done) * CHUNK and summary == resumed.summary
+    # two sessions, the first sharded over 2 devices = one device, uninterrupted
+    _assert_metrics_equal(_per_sample(out), in_process.metrics["pismc"], rtol=1e-8)
+    assert _close(summary["controllers"], in_process.summary["controllers"])
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_give_the_summary_of_one(tmp_path, in_process):
+    out = tmp_path / "mc2"
+    coord = f"127.0.0.1:{_free_port()}"
+    procs = [
+        subprocess.Popen(CLI + ["--out", str(out), "--coordinator", coord, "--num-processes", "2", "--process-id",
+                                str(i)], env=_env(1), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for i in range(2)
+    ]  # fmt: skip
+    outs = [p.communicate(timeout=300) for p in procs]
+    assert all(p.returncode == 0 for p in procs), outs
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["processes"] == 2 and summary["devices"] == 2
+    _assert_metrics_equal(_per_sample(out), in_process.metrics["pismc"], rtol=1e-8)
+    one, two = in_process.summary["controllers"]["pismc"], summary["controllers"]["pismc"]
+    assert json.dumps(one, sort_keys=True) == json.dumps(two, sort_keys=True) or _close(one, two)
+
+
+def _close(a, b):
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_close(a[k], b[k]) for k in a)
+    if isinstance(a, list):
+        return len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b))
+    if isinstance(a, float):
+        return a == pytest.approx(b, rel=1e-8)
+    return a == b
+
+
+# --- gradient studies -------------------------------------------------------------
+def test_sensitivity_matches_central_differences_and_ascent_never_loses(plant0, pismc):
+    unc = Uncertainty.paper_default()
+    ro = worstcase.gradient_rollout(plant0, pismc["pismc"], REF, unc, T_SHORT)
+    draws = unc.draws(jax.random.PRNGKey(0), np.arange(5), plant0)
+    rows = worstcase.sensitivity(ro, unc, draws, batch=3)  # two batches (one padded), one compiled shape
+    assert [abs(r["effect_rad"]) for r in rows] == sorted((abs(r["effect_rad"]) for r in rows), reverse=True)
+    for r in rows:
+        if r["parameter"] in ("payload", "Kt"):
+            h = 1e-4 * r["spread"]
+            up = worstcase.mean_rms(ro, unc, draws, {r["parameter"]: h}, batch=3)
+            down = worstcase.mean_rms(ro, unc, draws, {r["parameter"]: -h}, batch=3)
+            assert r["gradient"] == pytest.approx((up - down) / (2 * h), rel=1e-4)
+    wc = worstcase.worst_case(ro, unc, {n: v[:3] for n, v in draws.items()}, steps=3)
+    start = wc["history"][0]
+    assert np.all(wc["objective"] >= start) and np.all(np.isfinite(wc["objective"]))
+    assert wc["objective"].max() > start.max()  # the ascent found a worse plant
+    box = unc.draw_box(plant0)
+    for n, (lo, hi) in box.items():
+        assert np.all((wc["draws"][n] >= lo - 1e-12) & (wc["draws"][n] <= hi + 1e-12))
