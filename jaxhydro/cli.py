@@ -146,8 +146,24 @@ def host_devices() -> None:
         os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
 
 
+def compilation_cache() -> None:
+    """Keep compiled programs on disk ($JAXHYDRO_CACHE/xla, default ~/.cache/jaxhydro/xla), so a
+    second run of the same study skips XLA's compilation (seconds to a minute per rollout
+    configuration), unless the user configured JAX's cache (JAX_COMPILATION_CACHE_DIR) or
+    set JAXHYDRO_XLA_CACHE=0."""
+    if "JAX_COMPILATION_CACHE_DIR" in os.environ or os.environ.get("JAXHYDRO_XLA_CACHE", "1") == "0":
+        return
+    import jax
+
+    from .kernels.symbolic import cache_dir
+
+    jax.config.update("jax_compilation_cache_dir", str(cache_dir().parent / "xla"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
 def main(argv=None) -> int:
     host_devices()
+    compilation_cache()
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

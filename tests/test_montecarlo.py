@@ -92,7 +92,8 @@ CLI = [sys.executable, "-m", "jaxhydro.cli", "montecarlo", "--samples", str(N), 
 
 
 def _env(devices):
-    return {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}"}
+    # no persistent XLA cache: each run compiles, as on a fresh machine
+    return {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}", "JAXHYDRO_XLA_CACHE": "0"}
 
 
 def _chunks(out):
