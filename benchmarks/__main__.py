@@ -1,7 +1,8 @@
 """python -m benchmarks [NAMES...] [options]: run the benchmark suite.
 
-NAMES: throughput, breakdown, baselines, roofline, gradient (default: all but
-baselines, in that order; the baselines take about 20 minutes).
+NAMES: throughput, breakdown, baselines, roofline, gradient, montecarlo
+(default: all but baselines and montecarlo, in that order; the baselines take
+about 20 minutes, montecarlo (jaxhydro montecarlo end to end) about 3).
 
 The suite runs with one XLA host device per CPU core (it sets
 XLA_FLAGS=--xla_force_host_platform_device_count=<cores> unless XLA_FLAGS is
@@ -17,7 +18,7 @@ import argparse
 import os
 import sys
 
-NAMES = ("throughput", "breakdown", "baselines", "roofline", "gradient")
+NAMES = ("throughput", "breakdown", "baselines", "roofline", "gradient", "montecarlo")
 DEFAULT = ("throughput", "breakdown", "roofline", "gradient")
 
 
@@ -31,6 +32,8 @@ def parse(argv):
     p.add_argument("--horizons", default="1,3,10", help="gradient horizons in s (default: %(default)s)")
     p.add_argument("--grad-batch", type=int, default=64, help="batch of the gradient benchmark (default: %(default)s)")
     p.add_argument("--roofline-batch", type=int, default=4096, help="batch whose throughput the roofline uses (default: %(default)s)")
+    p.add_argument("--mc-samples", default="2048,10000,20000", help="Monte Carlo study sizes (default: %(default)s)")
+    p.add_argument("--mc-chunk", type=int, default=1024, help="Monte Carlo chunk (default: %(default)s)")
     p.add_argument("--repeats", type=int, default=3, help="timed repeats after warm-up (default: %(default)s)")
     p.add_argument("--budget", type=float, default=60.0, help="seconds of repeats per case before stopping early")
     p.add_argument("--fresh", action="store_true", help="discard earlier results instead of resuming")
@@ -50,7 +53,8 @@ def parse(argv):
 
     args.batches = sizes(args.batches, "--batches")
     args.baseline_batches = sizes(args.baseline_batches, "--baseline-batches")
-    for what in ("grad_batch", "roofline_batch", "breakdown_batch", "repeats"):
+    args.mc_samples = sizes(args.mc_samples, "--mc-samples")
+    for what in ("grad_batch", "roofline_batch", "breakdown_batch", "repeats", "mc_chunk"):
         if getattr(args, what) < 1:
             p.error(f"--{what.replace('_', '-')} must be >= 1, got {getattr(args, what)}")
     try:
@@ -95,6 +99,8 @@ def main(argv=None) -> int:
             results[name] = suite.roofline(args.roofline_batch, args.fresh, log, results.get("throughput"))
         elif name == "gradient":
             results[name] = suite.gradient(args.horizons, args.grad_batch, args.repeats, args.budget, args.fresh, log)
+        elif name == "montecarlo":
+            results[name] = suite.montecarlo(args.mc_samples, args.mc_chunk, args.fresh, log)
     print(report.table())
     report.figure()
     return 0

@@ -1,4 +1,4 @@
-"""The benchmarks: throughput, breakdown, baselines, roofline, gradient.
+"""The benchmarks: throughput, breakdown, baselines, roofline, gradient, montecarlo.
 
 Every benchmark runs the paper's setup (default arm, PISMC with boundary
 layer, cycloidal motion, dt = 1 ms) with payloads drawn uniformly in [0, 10] kg,
@@ -316,4 +316,51 @@ def gradient(horizons, batch, repeats, budget_s, fresh, log, max_temp_gb=12.0):
             common.save(name, res)
             msg = case.get("skipped") or f"grad/forward {case['ratio']:.2f}"
             log(f"  gradient {key}: {msg}, peak memory {temp_gb:.3f} GB, gradient compile {grad_compile:.1f} s")
+    return res
+
+
+# --- Monte Carlo study, end to end ---------------------------------------------
+def montecarlo(sizes, chunk, fresh, log, controllers="pismc"):
+    """`jaxhydro montecarlo` (default uncertainty) as a user runs it: a fresh process per
+    size, no persistent XLA cache (compilation included), peak RSS from wait4."""
+    import json
+    import os
+    import pathlib
+    import subprocess
+    import sys
+    import tempfile
+
+    name = "montecarlo"
+    res = {} if fresh else common.load(name)
+    res.setdefault("cases", {})
+    res["machine"] = common.machine()
+    res["setup"] = dict(command="jaxhydro montecarlo --samples N --controllers pismc --gradient-for none",
+                        uncertainty="paper default", chunk=chunk, t_final_s=T_FINAL, dt_s=DT)  # fmt: skip
+    for n in sizes:
+        key = f"{controllers}/{n}"
+        if key in res["cases"]:
+            log(f"  montecarlo {key}: done before, kept")
+            continue
+        with tempfile.TemporaryDirectory() as tmp:
+            cmd = [sys.executable, "-m", "jaxhydro.cli", "montecarlo", "--samples", str(n), "--chunk", str(chunk),
+                   "--controllers", controllers, "--gradient-for", "none", "--quiet", "--out", tmp]  # fmt: skip
+            start = time.perf_counter()
+            proc = subprocess.Popen(cmd, env={**os.environ, "JAXHYDRO_XLA_CACHE": "0"}, stdout=subprocess.DEVNULL)
+            _, status, usage = os.wait4(proc.pid, 0)
+            wall = time.perf_counter() - start
+            if status:
+                raise RuntimeError(f"{' '.join(cmd)} failed ({status})")
+            summary = json.loads((pathlib.Path(tmp) / "summary.json").read_text())
+        c = summary["controllers"][controllers.split(",")[0]]
+        case = dict(
+            n_samples=n, study_wall_s=summary["wall_s"], process_wall_s=wall,
+            trajectories_per_s=summary["trajectories_per_s"], peak_rss_gb=usage.ru_maxrss / 2**20,
+            devices=summary["devices"], worst_joint_max_error_rad=c["worst_joint_max_error_rad"],
+            worst_joint_rms_error_rad=c["worst_joint_rms_error_rad"], n_chattering=c["n_chattering"],
+            n_failed=c["n_failed"],
+        )  # fmt: skip
+        res["cases"][key] = case
+        common.save(name, res)
+        log(f"  montecarlo {key}: {case['trajectories_per_s']:.0f} traj/s over the study "
+            f"({case['study_wall_s']:.1f} s, process {wall:.1f} s), peak RSS {case['peak_rss_gb']:.2f} GB")  # fmt: skip
     return res
