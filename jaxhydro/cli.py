@@ -62,17 +62,26 @@ def _montecarlo(args) -> int:
 
 
 def _bench(args) -> int:
-    import os
     import pathlib
 
     # the suite lives in the repository's benchmarks/ folder, not in the package
     if not (pathlib.Path.cwd() / "benchmarks" / "__main__.py").exists():
-        print("jaxhydro bench: run it from the repository root (where benchmarks/ is)", file=sys.stderr)
+        print(
+            "jaxhydro bench: the benchmark suite is not part of the installed package; it lives in the "
+            "benchmarks/ folder of the jaxhydro repository. Clone the repository, install it from there "
+            "(pip install -e .) and run `jaxhydro bench --help` from the clone's root.",
+            file=sys.stderr,
+        )
         return 2
     sys.path.insert(0, os.getcwd())
     from benchmarks.__main__ import main as bench_main
 
     return bench_main(args.rest)
+
+
+def _bench_argv(rest) -> int:
+    """`jaxhydro bench ...`: everything after 'bench' goes to the suite (its --help too)."""
+    return _bench(argparse.Namespace(rest=list(rest)))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -133,8 +142,11 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--num-processes", type=int, default=1, help="processes in the study (default: %(default)s)")
     m.add_argument("--process-id", type=int, default=0, help="this process's index (default: %(default)s)")
     m.set_defaults(func=_montecarlo)
-    b = sub.add_parser("bench", help="run the benchmark suite (same as python -m benchmarks)")
-    b.add_argument("rest", nargs=argparse.REMAINDER, help="arguments for the suite (see --help there)")
+    b = sub.add_parser(
+        "bench", add_help=False,  # --help goes to the suite, which lists its own options
+        help="run the benchmark suite of a repository clone (python -m benchmarks); bench --help lists its options",
+    )  # fmt: skip
+    b.add_argument("rest", nargs=argparse.REMAINDER, help="arguments for the suite")
     b.set_defaults(func=_bench)
     return p
 
@@ -164,6 +176,9 @@ def compilation_cache() -> None:
 def main(argv=None) -> int:
     host_devices()
     compilation_cache()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["bench"]:
+        return _bench_argv(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

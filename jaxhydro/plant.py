@@ -137,7 +137,8 @@ class Plant(AbstractPlant):
         return self.u_max
 
     def with_payload(self, payload) -> "Plant":
-        """The same plant carrying `payload` kg at the tool."""
+        """The same plant carrying `payload` kg (>= 0) at the tool."""
+        _checks.check_nonnegative("payload", payload, "kg")
         return eqx.tree_at(
             lambda p: p.arm.payload, self, jnp.asarray(payload, dtype=self.arm.payload.dtype)
         )

@@ -1,0 +1,72 @@
+"""The command line: help for every verb, bad input refused before anything compiles."""
+
+import pathlib
+
+import pytest
+
+from jaxhydro import cli
+from jaxhydro.studies import gains
+
+
+@pytest.fixture(autouse=True)
+def _no_side_effects(monkeypatch):
+    """cli.main sets XLA_FLAGS and JAX's persistent cache when they are unset: not here."""
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+    monkeypatch.setenv("JAXHYDRO_XLA_CACHE", "0")
+
+
+def test_with_payload_checks_concrete_values(plant0):
+    with pytest.raises(ValueError, match=r"payload must be finite and in \[0, inf\) kg"):
+        plant0.with_payload(-1.0)
+    assert float(plant0.with_payload(2.5).arm.payload) == 2.5
+
+
+@pytest.mark.parametrize("verb", ["reproduce", "montecarlo"])
+def test_every_flag_is_explained(verb, capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main([verb, "--help"])
+    assert exc.value.code == 0
+    text = capsys.readouterr().out
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command").choices[verb]
+    for action in sub._actions:
+        if action.option_strings and action.dest != "help":
+            assert action.help, f"{verb} {action.option_strings} has no help"
+            assert action.option_strings[0] in text
+
+
+def test_bench_help_reaches_the_suite_and_outside_a_clone_says_how(capsys, monkeypatch, tmp_path):
+    root = pathlib.Path(__file__).resolve().parents[1]
+    monkeypatch.chdir(root)
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["bench", "--help"])
+    assert exc.value.code == 0 and "--mc-samples" in capsys.readouterr().out  # the suite's own options
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(["bench", "--help"]) == 2
+    assert "Clone the repository" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--samples", "0"], "n_samples must be an integer >= 1"),
+        (["--controllers", "pismc,pid"], "unknown controller 'pid'"),
+        (["--uncertainty", '{"mass": {"dist": "uniform", "low": 0, "high": 1}}'], "unknown plant parameter 'mass'"),
+        (["--uncertainty", '{"payload": {"dist": "uniform", "low": 3, "high": 1}}'], "low must be < high"),
+        (["--uncertainty", "no_such_file.json"], "does not exist"),
+        (["--gains", "no_such_gains.json"], "does not exist"),
+        (["--chunk", "100000000"], "chunk=100000000 needs about"),
+    ],
+)
+def test_montecarlo_bad_input_is_named(args, match, capsys, tmp_path):
+    assert cli.main(["montecarlo", "--out", str(tmp_path / "mc"), "--quiet"] + args) == 2
+    assert match in capsys.readouterr().err
+    assert not (tmp_path / "mc" / "chunks").exists() or not any((tmp_path / "mc" / "chunks").iterdir())
+
+
+def test_gains_file_for_a_controller_not_run(tmp_path, capsys):
+    g = tmp_path / "gains.json"
+    g.write_text('{"controller": "ijc", "poles": [-70, -87.5, -105]}')
+    assert cli.main(["montecarlo", "--controllers", "pismc", "--gains", str(g), "--out", str(tmp_path / "o")]) == 2
+    assert "--gains given for ['ijc']" in capsys.readouterr().err
+    assert gains.load(g)["controller"] == "ijc"  # the file itself is valid: the refusal is about the pairing
