@@ -1,7 +1,7 @@
 """jaxhydro: hydraulically actuated robot manipulators and their robust controllers, in JAX.
 
-The physics follows MODEL.md (shared with this repository); equation numbers in
-docstrings refer to it. Importing jaxhydro turns on JAX's float64 mode (stiff
+The physics is described in docs/model.md (in the repository); docstrings cite its
+sections and the paper's equation numbers. Importing jaxhydro turns on JAX's float64 mode (stiff
 hydraulics need it); set JAXHYDRO_X64=0 before import to keep float32, or cast
 a plant with `jaxhydro.astype(plant, jnp.float32)`.
 """

@@ -1,4 +1,4 @@
-"""Electrohydraulic servo actuators, one per joint: MODEL.md section 2, eqs. (4)-(12).
+"""Electrohydraulic servo actuators, one per joint: docs/model.md section 2, eqs. (4)-(12).
 
 A servo valve drives a rotary hydraulic motor that drives joint i through a
 gear, q_i = n_g,i thm_i. Every symbol is an (N,) array, one entry per joint,
@@ -44,7 +44,7 @@ ACTUATOR_SYMBOLS = {
     "Kv": ("m/V", 0.0, True, None),
 }
 
-DEFAULT_ACTUATOR = dict(  # MODEL.md section 2, the same on every joint
+DEFAULT_ACTUATOR = dict(  # docs/model.md section 2, the same on every joint
     beta_e=1.0e9, Vt=5.0e-5, Dm=2.5e-6, Jm=2.0e-3, Bm=5.0e-3, Kt=1.0e-12,
     G=0.05, Gn=0.01, n_g=0.1, Cd=0.61, w=4.0e-3, rho=850.0, Ps=14e6, Kv=5.0e-5,
 )  # fmt: skip
@@ -88,7 +88,7 @@ class Actuators(eqx.Module):
     def uniform(cls, n_joints: int, **symbols) -> "Actuators":
         """N actuators; each symbol a scalar (all joints) or an (N,) array.
 
-        Symbols left out take MODEL.md's defaults.
+        Symbols left out take docs/model.md's defaults.
         """
         unknown = set(symbols) - set(ACTUATOR_SYMBOLS)
         if unknown:
@@ -105,7 +105,7 @@ class Actuators(eqx.Module):
             values[name] = jnp.broadcast_to(v, (n_joints,))
         return cls(**values)
 
-    # --- coefficients of the third-order form (4)-(10), MODEL.md 2 -------------
+    # --- coefficients of the third-order form (4)-(10), docs/model.md 2 -------------
     @property
     def hydraulic_stiffness(self):
         """4 beta_e / Vt, Pa/m^3."""
@@ -148,7 +148,7 @@ class Actuators(eqx.Module):
 
     @property
     def flow_gain_nominal(self) -> Float[Array, " n"]:
-        """Kq0 = Cd w sqrt(Ps / rho) at P_L = 0, m^2/s (MODEL.md 4)."""
+        """Kq0 = Cd w sqrt(Ps / rho) at P_L = 0, m^2/s (docs/model.md 4)."""
         return self.Cd * self.w * jnp.sqrt(self.Ps / self.rho)
 
     def input_gain(self, p_load, u) -> Float[Array, " n"]:

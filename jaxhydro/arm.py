@@ -1,4 +1,4 @@
-"""Rigid serial linkage of revolute joints: MODEL.md section 1, eqs. (1)-(3), (15).
+"""Rigid serial linkage of revolute joints: docs/model.md section 1, eqs. (1)-(3), (15).
 
 An `Arm` is a pytree of per-joint arrays (leading axis = joint), so the same
 code serves any number of joints, and every mass, length and inertia is a leaf
@@ -9,7 +9,7 @@ chain description and autodiff:
 * `mass_matrix` M = dT/dq'', `coriolis` D and `gravity_torque` g from it;
 * `torque_rate` Tdot = M q''' + h, h = jvp(T, (q, q', q''), (q', q'', 0)) (15);
 
-and, as the independent reference construction of MODEL.md 1 that the tests
+and, as the independent reference construction of docs/model.md 1 that the tests
 hold the recursion to: `mass_matrix_from_energy` (kinetic energy of the link
 Jacobians), `coriolis_matrix` (Christoffel symbols) and `potential_energy`.
 
@@ -27,7 +27,7 @@ from jaxtyping import Array, Float
 
 from . import _checks
 
-GRAVITY = 9.81  # m/s^2, MODEL.md section 1
+GRAVITY = 9.81  # m/s^2, docs/model.md section 1
 
 
 def _as_float(x):
@@ -45,7 +45,7 @@ class Arm(eqx.Module):
         link_com:       (N, 3) m, centre of mass in the link frame.
         link_inertia:   (N, 3, 3) kg m^2, about the centre of mass, link frame.
         tool:           (3,) m, tool point in the last link's frame.
-        payload:        () kg, point mass xi at the tool point (MODEL.md 1).
+        payload:        () kg, point mass xi at the tool point (docs/model.md 1).
     """
 
     joint_origin: Float[Array, "n 3"] = eqx.field(converter=_as_float)
@@ -123,7 +123,7 @@ def tool_position(arm: Arm, q: Float[Array, " n"]) -> Float[Array, " 3"]:
 def mass_matrix_from_energy(arm: Arm, q: Float[Array, " n"]) -> Float[Array, "n n"]:
     """M(q, xi) from the kinetic energy, kg m^2: sum of m Jv^T Jv + Jw^T R I R^T Jw.
 
-    The reference construction of MODEL.md 1 (link Jacobians by autodiff); the
+    The reference construction of docs/model.md 1 (link Jacobians by autodiff); the
     hot path uses `mass_matrix` (from the Newton-Euler recursion) and the tests
     check that both agree.
     """
@@ -256,7 +256,7 @@ def torque_rate(arm: Arm, q, qd, qdd, qddd, gravity) -> Float[Array, " n"]:
 def anthropomorphic_arm(
     d1=0.5, Izz1=0.6, m2=12.0, l2=0.6, lc2=0.3, m3=8.0, l3=0.5, lc3=0.25, payload=0.0
 ) -> Arm:
-    """The default 3-DOF revolute arm of MODEL.md section 1 (lengths m, masses kg).
+    """The default 3-DOF revolute arm of docs/model.md section 1 (lengths m, masses kg).
 
     Joint 1 is the vertical waist axis, joints 2 and 3 are horizontal; q2 is
     the elevation of link 2, q3 link 3's angle relative to link 2, both

@@ -78,7 +78,7 @@ class AbstractController(eqx.Module):
         return u, info, ControllerState(xi=xi, rate=rate, t=jnp.asarray(t, x.dtype))
 
 
-# --- linear design on the input rows (MODEL.md 5-6) ----------------------------
+# --- linear design on the input rows (docs/model.md 5-6) ----------------------------
 def validate_poles(poles, n_joints: int) -> np.ndarray | Float[Array, "n 3"]:
     """Poles (N, 3) per joint: real part < 0, complex ones with their conjugate."""
     poles_arr = jnp.asarray(poles)
@@ -114,7 +114,7 @@ def characteristic_rows(poles: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
 
 
 def place_poles(a_r, b_r, poles) -> Float[Array, "n 3n"]:
-    """K = B_r^-1 (A_des_r - A_r): A + B K has exactly the poles (MODEL.md 5)."""
+    """K = B_r^-1 (A_des_r - A_r): A + B K has exactly the poles (docs/model.md 5)."""
     a_des = block_rows(characteristic_rows(poles).astype(a_r.dtype))
     return jnp.linalg.solve(b_r, a_des - a_r)
 

@@ -1,4 +1,4 @@
-"""Gain-design helpers for PISMC: MODEL.md 4-5, eqs. (27)-(28), (34), (38)-(40).
+"""Gain-design helpers for PISMC: docs/model.md 4-5, eqs. (27)-(28), (34), (38)-(40).
 
 * `uncertainty_bounds`: alpha = sup ||H X|| / ||X||, beta = sup ||E||, and mu,
   the smallest eigenvalue of the symmetric part of C B_bar (I + E) (C B_bar)^-1,
@@ -114,7 +114,7 @@ def uncertainty_bounds(
 def certified_gammas(controller: PISMC, bounds: UncertaintyBounds, paper: bool = False):
     """Lower bounds on (gamma1, gamma2, gamma3) for the hitting condition (34).
 
-    With mu (MODEL.md 5): g1 > (alpha ||CB|| + ||CBK||) / mu, g2 > alpha ||CB|| / mu,
+    With mu (docs/model.md 5): g1 > (alpha ||CB|| + ||CBK||) / mu, g2 > alpha ||CB|| / mu,
     g3 > beta ||CB|| / mu; inf when mu <= 0 (the theorem does not apply).
     paper=True divides by (1 + beta) instead, as printed in (38)-(40).
     """

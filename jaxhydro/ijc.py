@@ -1,4 +1,4 @@
-"""Independent Joint linear Controller: MODEL.md 6, eqs. (43)-(44).
+"""Independent Joint linear Controller: docs/model.md 6, eqs. (43)-(44).
 
 Each joint is a SISO servo on its own actuator with the constant reflected
 inertia J_i = Jm + n_g^2 M_ii(q_bar, 0); coupling, gravity and Coriolis are
@@ -16,7 +16,7 @@ from . import _checks
 from .controller import AbstractController, ControlInfo, feedforward, place_poles, validate_poles
 from .nominal import nominal_input_rows
 
-DEFAULT_POLES = (-70.0, -87.5, -105.0)  # rad/s, every joint (MODEL.md 6)
+DEFAULT_POLES = (-70.0, -87.5, -105.0)  # rad/s, every joint (docs/model.md 6)
 
 
 class IJC(AbstractController):

@@ -1,17 +1,17 @@
-"""The nominal linear model (A_bar, B_bar): MODEL.md section 4, eqs. (22)-(29).
+"""The nominal linear model (A_bar, B_bar): docs/model.md section 4, eqs. (22)-(29).
 
 At rest at q_bar with payload xi_bar and P_L = 0 (Kq = Kq0):
 
     A_bar_r = J_bar^-1 diag(Jm) A_r,   B_bar_r = J_bar^-1 diag(Jm) diag(b0),
 
 J_bar = J_tot(q_bar, xi_bar). T, h and nu are left out of A_bar: the plain
-nominal of MODEL.md 4, the default. `leakage_damping=True` keeps the term
-f * M(q_bar) Ng thm'' (MODEL.md 4's refinement), which lifts the nominal
+nominal of docs/model.md 4, the default. `leakage_damping=True` keeps the term
+f * M(q_bar) Ng thm'' (docs/model.md 4's refinement), which lifts the nominal
 damping from zeta 0.003-0.06 to 0.12-0.5, close to the plant's. The
 chained rows of (A_bar, B_bar) are exact integrators, so only the input rows
 (`_r`, one per joint) carry information; `chain` assembles the full matrices.
 
-`decoupled=True` gives the independent-joint model of MODEL.md 6: each joint
+`decoupled=True` gives the independent-joint model of docs/model.md 6: each joint
 sees only its own reflected inertia Jm + n_g^2 M_ii(q_bar, xi_bar).
 """
 
@@ -51,7 +51,7 @@ def nominal_input_rows(
     """(A_bar_r (N, 3N), B_bar_r (N, N)) at rest at q_bar (rad), payload (kg).
 
     leakage_damping=True keeps the part f * M(q_bar) Ng thm'' of f * T in A_bar
-    (the refinement of MODEL.md 4: the leakage damping reflected through the
+    (the refinement of docs/model.md 4: the leakage damping reflected through the
     link inertia), which the plain nominal model drops.
     """
     _checks.check_shape("q_bar", q_bar, (plant.n_joints,))
@@ -79,5 +79,5 @@ def _nominal_rows(plant: Plant, q_bar, payload, decoupled: bool, leakage_damping
 
 
 def nominal_model(plant: Plant, q_bar, payload=0.0, decoupled: bool = False, leakage_damping: bool = False):
-    """(A_bar (3N, 3N), B_bar (3N, N)) of MODEL.md 4 at q_bar (rad), payload (kg)."""
+    """(A_bar (3N, 3N), B_bar (3N, N)) of docs/model.md 4 at q_bar (rad), payload (kg)."""
     return chain(*nominal_input_rows(plant, q_bar, payload, decoupled, leakage_damping))

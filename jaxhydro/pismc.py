@@ -1,4 +1,4 @@
-"""Proportional-Integral Sliding Mode Control: MODEL.md 5, eqs. (30)-(37).
+"""Proportional-Integral Sliding Mode Control: docs/model.md 5, eqs. (30)-(37).
 
     Z = X - Xd,  sigma = C Z - eta,  eta' = C (A_bar + B_bar K) Z,  eta(0) = 0,
     U = -(C B_bar)^-1 (g1 ||Z|| + g2 ||Xd|| + g3 ||Omega||) s(sigma) + Omega   (37)
@@ -21,7 +21,7 @@ from .controller import AbstractController, ControlInfo, feedforward, place_pole
 from .nominal import chain, nominal_input_rows
 from .switching import AbstractSwitching, make_switching, safe_norm
 
-DEFAULT_POLES = (-80.0, -100.0, -120.0)  # rad/s, every joint (MODEL.md 5)
+DEFAULT_POLES = (-80.0, -100.0, -120.0)  # rad/s, every joint (docs/model.md 5)
 DEFAULT_GAMMAS = (1e3, 1e5, 1e5)
 DEFAULT_DELTA = 2e4
 
@@ -66,7 +66,7 @@ class PISMC(AbstractController):
         poles: (N, 3) or (3,) rad/s, Re < 0. gammas: three positive gains.
         delta: boundary-layer width (units of sigma). switching: 'boundary',
         'unit', 'tanh' or an `AbstractSwitching`. c3: (N,) surface weights
-        (default sqrt(B_bar_11 / B_bar_ii), MODEL.md 5).
+        (default sqrt(B_bar_11 / B_bar_ii), docs/model.md 5).
         """
         n = plant.n_joints
         if reference.n_joints != n:
@@ -125,7 +125,7 @@ class PISMC(AbstractController):
 
 @eqx.filter_jit  # one compiled design per plant structure (eager, it costs seconds of dispatch)
 def _design(plant, q_bar, payload_bar, poles, c3, leakage_damping: bool) -> dict:
-    """The matrices of a PISMC design (MODEL.md 5); c3 None: sqrt(B_bar_11 / B_bar_ii)."""
+    """The matrices of a PISMC design (docs/model.md 5); c3 None: sqrt(B_bar_11 / B_bar_ii)."""
     n = plant.n_joints
     a_r, b_r = nominal_input_rows(plant, q_bar, payload_bar, leakage_damping=leakage_damping)
     if c3 is None:

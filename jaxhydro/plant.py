@@ -1,4 +1,4 @@
-"""The integrated hydraulic manipulator: MODEL.md section 3, eq. (16).
+"""The integrated hydraulic manipulator: docs/model.md section 3, eq. (16).
 
 State X (3N,) joint by joint: [thm_1, thm_1', thm_1'', thm_2, ...] (motor
 rad, rad/s, rad/s^2); q = n_g thm. The motor jerks j = thm''' solve
@@ -36,7 +36,7 @@ def spd_solve(a: Float[Array, "n n"], b: Float[Array, "n ..."]) -> Float[Array, 
     """Solve a x = b for symmetric positive definite `a` by Cholesky.
 
     For n <= 6 the factorisation and both triangular solves are unrolled into
-    scalar operations (1.5-2x faster than a library solve under vmap, MODEL.md 3);
+    scalar operations (1.5-2x faster than a library solve under vmap, docs/model.md 3);
     larger systems use `jax.scipy.linalg.cho_solve`.
     """
     n = a.shape[-1]
@@ -153,7 +153,7 @@ class Plant(AbstractPlant):
         return self.n_g * self.split(x)[0]
 
     def _input_row_terms(self, x):
-        """(J_tot, drift numerator, P_L) of MODEL.md 3 at state x."""
+        """(J_tot, drift numerator, P_L) of docs/model.md 3 at state x."""
         act = self.actuators
         thm, thm_d, thm_dd = self.split(x)
         ng = act.n_g
@@ -181,7 +181,7 @@ class Plant(AbstractPlant):
     def drift_and_input_matrix(self, x, u):
         """(f_r (N,), B_r (N, N)): thm''' = f_r(X) + B_r(X, U, xi) sat(U).
 
-        B_r depends on U only through sgn(U) (and on P_L), MODEL.md 3.
+        B_r depends on U only through sgn(U) (and on P_L), docs/model.md 3.
         """
         j_tot, drift, p_load = self._input_row_terms(x)
         b = self.actuators.input_gain(p_load, saturate(u, self.u_max))
@@ -195,7 +195,7 @@ class Plant(AbstractPlant):
         )
         return self.actuators.load_pressure(thm, thm_d, thm_dd, torque)
 
-    # --- the physical form (states thm, thm', P_L), MODEL.md 2 -------------------
+    # --- the physical form (states thm, thm', P_L), docs/model.md 2 -------------------
     def physical_rhs(self, y, u):
         """d/dt of y = [thm_i, thm_i', P_L,i] per joint (3N,), the actuator in its
         physical form coupled to the arm: a second way to the same motion as (16)."""
@@ -214,7 +214,7 @@ class Plant(AbstractPlant):
 
 
 class LinearPlant(AbstractPlant):
-    """Xdot = A X + B sat(U): e.g. the nominal model itself (MODEL.md 4).
+    """Xdot = A X + B sat(U): e.g. the nominal model itself (docs/model.md 4).
 
     A: (3N, 3N), B: (3N, N), n_g: (N,) for q = n_g thm, u_max: V.
     It has no hydraulics: its load pressure is 0 and its supply unbounded.
@@ -257,9 +257,9 @@ ARM_SYMBOLS = ("d1", "Izz1", "m2", "l2", "lc2", "m3", "l3", "lc3")
 
 
 def default_plant(payload=0.0, **overrides) -> Plant:
-    """The default 3-DOF hydraulic arm of MODEL.md 1-2 carrying `payload` kg.
+    """The default 3-DOF hydraulic arm of docs/model.md 1-2 carrying `payload` kg.
 
-    Any MODEL.md symbol may be overridden by name: arm symbols (d1, Izz1, m2,
+    Any docs/model.md symbol may be overridden by name: arm symbols (d1, Izz1, m2,
     l2, lc2, m3, l3, lc3), actuator symbols (beta_e, Vt, Dm, Jm, Bm, Kt, G,
     Gn, n_g, Cd, w, rho, Ps, Kv; a scalar applies to every joint, an (3,)
     array gives one value per joint), `U_max` (V; inf switches the limit off)
@@ -286,13 +286,13 @@ def default_plant(payload=0.0, **overrides) -> Plant:
 
 # --- plain-array functional API (jit-, vmap- and grad-able as is) --------------
 def mass_matrix(plant: Plant, q) -> Float[Array, "n n"]:
-    """M(q, xi), kg m^2 (MODEL.md 1)."""
+    """M(q, xi), kg m^2 (docs/model.md 1)."""
     _checks.check_shape("q", q, (plant.n_joints,))
     return arm_lib.mass_matrix(plant.arm, q)
 
 
 def gravity(plant: Plant, q) -> Float[Array, " n"]:
-    """g(q, xi), N m (MODEL.md 1)."""
+    """g(q, xi), N m (docs/model.md 1)."""
     _checks.check_shape("q", q, (plant.n_joints,))
     return arm_lib.gravity_torque(plant.arm, q, plant.gravity)
 
@@ -312,6 +312,6 @@ def plant_rhs(plant: AbstractPlant, x, u) -> Float[Array, " 3n"]:
 
 
 def load_pressure(plant: AbstractPlant, x) -> Float[Array, " n"]:
-    """P_L (Pa) recovered from the state (MODEL.md 2)."""
+    """P_L (Pa) recovered from the state (docs/model.md 2)."""
     _checks.check_shape("x", x, (3 * plant.n_joints,))
     return plant.load_pressure(x)

@@ -1,4 +1,4 @@
-"""Reference motion: the cycloidal point-to-point motion of MODEL.md 7, eqs. (41)-(42).
+"""Reference motion: the cycloidal point-to-point motion of docs/model.md 7, eqs. (41)-(42).
 
     q_d(t) = q(0) + Delta / (2 pi) [2 pi t / tau - sin(2 pi t / tau)],  0 <= t < tau,
     q_d(t) = q(tau) afterwards,  Delta = q(tau) - q(0).
@@ -46,7 +46,7 @@ class CycloidalReference(eqx.Module):
 
     @property
     def midpoint(self) -> Float[Array, " n"]:
-        """(q(0) + q(tau)) / 2, the default nominal configuration q_bar (MODEL.md 4)."""
+        """(q(0) + q(tau)) / 2, the default nominal configuration q_bar (docs/model.md 4)."""
         return 0.5 * (self.q_start + self.q_goal)
 
     def __call__(self, t):

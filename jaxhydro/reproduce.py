@@ -59,7 +59,7 @@ def run(out_dir="reproduce_out", log=print) -> dict:
     runs = {name: _batched(plant, c, ref, PAYLOADS) for name, c in ctrls.items()}
     log(f"  closed-loop runs done ({time.perf_counter() - start:.1f} s)")
 
-    # uncertainty bounds and certified gammas (MODEL.md 4-5)
+    # uncertainty bounds and certified gammas (docs/model.md 4-5)
     bounds = design.uncertainty_bounds(plant, ctrls["PISMC"], ref, payloads=np.linspace(0, 10, 11))
     worst = design.uncertainty_bounds(plant, ctrls["PISMC"], ref, payloads=np.linspace(0, 10, 11), signs="all")
     g_cert = design.certified_gammas(ctrls["PISMC"], bounds)

@@ -1,4 +1,4 @@
-"""Switching functions s(sigma) of the PISMC law (37), MODEL.md 5.
+"""Switching functions s(sigma) of the PISMC law (37), docs/model.md 5.
 
 Each is a small pytree with `__call__(sigma)`; a new one is one new class.
 `width` is the boundary-layer width delta (units of sigma), 0 for the

@@ -1,4 +1,4 @@
-"""Rigid-arm dynamics (MODEL.md 1): closed forms, invariants and energy balance."""
+"""Rigid-arm dynamics (docs/model.md 1): closed forms, invariants and energy balance."""
 
 import diffrax
 import jax
@@ -12,7 +12,7 @@ D1, IZZ1, M2, L2, LC2, M3, L3, LC3 = 0.5, 0.6, 12.0, 0.6, 0.3, 8.0, 0.5, 0.25
 
 
 def closed_form_mass(q, xi):
-    """MODEL.md 1's closed form for the default arm."""
+    """docs/model.md 1's closed form for the default arm."""
     i2, i3 = M2 * L2**2 / 12, M3 * L3**2 / 12
     q2, q3 = q[1], q[2]
     q23 = q2 + q3
@@ -82,7 +82,7 @@ def test_mass_matrix_spd_and_skew_symmetry(rng, plant10):
 
 def test_newton_euler_equals_lagrangian_construction(rng, plant10):
     """Two ways to the same dynamics: the recursion (hot path) against the
-    kinetic/potential-energy construction of MODEL.md 1."""
+    kinetic/potential-energy construction of docs/model.md 1."""
     arm, grav = plant10.arm, plant10.gravity
     for _ in range(10):
         q, qd, qdd = (jnp.asarray(rng.normal(size=3)) for _ in range(3))

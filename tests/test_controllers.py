@@ -1,4 +1,4 @@
-"""PISMC and IJC design (MODEL.md 5-6): exact pole placement, exact feedforward,
+"""PISMC and IJC design (docs/model.md 5-6): exact pole placement, exact feedforward,
 switching functions, uncertainty bounds, and bad input."""
 
 import jax

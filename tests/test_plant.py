@@ -1,4 +1,4 @@
-"""The integrated plant (MODEL.md 2-4): two forms agree, the valve law is safe,
+"""The integrated plant (docs/model.md 2-4): two forms agree, the valve law is safe,
 every parameter is a differentiable leaf, and the nominal model is the plant's
 exact linearisation where the dropped terms vanish."""
 

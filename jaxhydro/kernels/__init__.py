@@ -1,4 +1,4 @@
-"""The fast kernels: the plant of MODEL.md 1-3 on scalars, beside the reference
+"""The fast kernels: the plant of docs/model.md 1-3 on scalars, beside the reference
 implementation (`jaxhydro.arm`, `jaxhydro.plant`) the tests hold them to.
 
 * `scalar`: constant-folding arithmetic on scalars (Python floats or () arrays);

@@ -1,4 +1,4 @@
-"""The rigid-arm dynamics of MODEL.md 1 on scalars, geometry folded in.
+"""The rigid-arm dynamics of docs/model.md 1 on scalars, geometry folded in.
 
 `ArmSpec` is the static part of an `jaxhydro.Arm`: the joint axes and fixed
 rotations (constants of the geometry) and which entries of the other leaves

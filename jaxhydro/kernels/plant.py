@@ -90,7 +90,7 @@ class PlantKernel:
         return x[0::3], x[1::3], x[2::3]
 
     def load_pressure(self, thm, thm_d, thm_dd, torque):
-        """P_L per joint (Pa) from the motor state and the link torque (MODEL.md 2)."""
+        """P_L per joint (Pa) from the motor state and the link torque (docs/model.md 2)."""
         out = []
         for c, a, ad, add, t in zip(self.joints, thm, thm_d, thm_dd, torque):
             pdd, pd, p1, p3, pt = c.pressure

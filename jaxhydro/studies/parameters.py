@@ -6,8 +6,8 @@ pytrees: under `jax.vmap` over `values` they build a batch of plants.
 
 * payload (kg), U_max (V), g (m/s^2): scalars, one per sample;
 * actuator symbols (beta_e, Vt, Dm, Jm, Bm, Kt, G, Gn, n_g, Cd, w, rho, Ps,
-  Kv; MODEL.md 2): (N,) per joint; a scalar value applies to every joint;
-* arm symbols (d1, Izz1, m2, l2, lc2, m3, l3, lc3; MODEL.md 1): scalars of
+  Kv; docs/model.md 2): (N,) per joint; a scalar value applies to every joint;
+* arm symbols (d1, Izz1, m2, l2, lc2, m3, l3, lc3; docs/model.md 1): scalars of
   the default anthropomorphic arm (`jaxhydro.anthropomorphic_arm`), rebuilt with
   the new value so that coupled leaves follow (the rods' inertia m l^2 / 12).
 """
