@@ -11,8 +11,17 @@ from ._version import __version__
 
 def _reproduce(args) -> int:
     from . import reproduce
+    from .studies import gains as gains_lib
 
-    report = reproduce.run(args.out)
+    try:
+        given = {}
+        for path in args.gains or []:
+            g = gains_lib.load(path)
+            given[g["controller"]] = g
+    except ValueError as exc:
+        print(f"jaxhydro reproduce: {exc}", file=sys.stderr)
+        return 2
+    report = reproduce.run(args.out, gains=given)
     return 0 if all(report["checks"].values()) or not args.strict else 1
 
 
@@ -61,6 +70,44 @@ def _montecarlo(args) -> int:
     return 0
 
 
+def _tune(args) -> int:
+    from . import CycloidalReference, default_plant
+    from .reproduce import PAPER_MOTION
+    from .studies import gains as gains_lib, tuning
+    from .studies.uncertainty import Uncertainty
+
+    try:
+        unc = Uncertainty.from_json(args.uncertainty) if args.uncertainty else Uncertainty.paper_default()
+        if args.controller not in gains_lib.CONTROLLERS:
+            raise ValueError(f"--controller must be one of {sorted(gains_lib.CONTROLLERS)}, got {args.controller!r}")
+        init = gains_lib.load(args.gains) if args.gains else None
+        if init and init["controller"] != args.controller:
+            raise ValueError(f"--gains is for {init['controller']!r}, not --controller {args.controller!r}")
+        for name in ("steps", "batch", "holdout"):
+            if getattr(args, name) < 1:
+                raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
+        if not args.learning_rate > 0:
+            raise ValueError(f"--learning-rate must be > 0, got {args.learning_rate}")
+        ref = CycloidalReference(**PAPER_MOTION)
+        cost = tuning.Cost(reduce=args.reduce, alpha=args.alpha)
+        report = tuning.run(default_plant(), args.controller, ref, unc, args.out, steps=args.steps, batch=args.batch,
+                            holdout=args.holdout, seed=args.seed, learning_rate=args.learning_rate,
+                            t_final=args.t_final, init=init, resume=args.resume, progress=not args.quiet,
+                            cost=cost, fresh_samples=not args.fixed_batch, tune_c3=args.tune_c3,
+                            baseline_methods=[m for m in args.baselines.split(",") if m] if args.baselines else ())  # fmt: skip
+    except (ValueError, TypeError) as exc:
+        print(f"jaxhydro tune: {exc}", file=sys.stderr)
+        return 2
+    h = report["held_out"]
+    for k in ("start", "tuned"):
+        mx, rms = h[k]["worst_joint_max_error_rad"], h[k]["worst_joint_rms_error_rad"]
+        print(f"{k:>6}: held-out worst-joint max error median {1e3 * mx['q50']:.3f} mrad, q95 {1e3 * mx['q95']:.3f}, "
+              f"RMS median {1e3 * rms['q50']:.3f} mrad, chattering {h[k]['n_chattering']}, failed {h[k]['n_failed']}")
+    print(f"eval-batch cost {report['eval_cost']['start']:.4g} -> {report['eval_cost']['tuned']:.4g}; "
+          f"written to {args.out}/ (gains.json, report.json, history.json, figures)")
+    return 0
+
+
 def _bench(args) -> int:
     import pathlib
 
@@ -94,6 +141,8 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("reproduce", help="run the paper's experiment on the default arm; write figures and metrics")
     r.add_argument("--out", default="reproduce_out", help="output folder (default: %(default)s)")
     r.add_argument("--strict", action="store_true", help="exit 1 if any of the study's bars fails")
+    r.add_argument("--gains", action="append", metavar="gains.json",
+                   help="gains file from jaxhydro tune, for PISMC or IJC; repeat for both (default: docs/model.md's)")
     r.set_defaults(func=_reproduce)
     m = sub.add_parser(
         "montecarlo",
@@ -142,6 +191,36 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--num-processes", type=int, default=1, help="processes in the study (default: %(default)s)")
     m.add_argument("--process-id", type=int, default=0, help="this process's index (default: %(default)s)")
     m.set_defaults(func=_montecarlo)
+    t = sub.add_parser(
+        "tune",
+        help="tune a controller's gains by gradient (optax) over sampled plants",
+        description="Gradient-based gain tuning through the closed loop: adam on a robust cost (CVaR over a batch "
+        "of sampled plants of tracking error, effort, saturation, pressure, TV(U) and the sampled-loop margin), "
+        "with rejection of non-finite or jumping steps, checkpoints and resume; then a held-out Monte Carlo of "
+        "the start and the tuned gains. Writes OUT/gains.json (what --gains reads), OUT/report.json, "
+        "OUT/history.json, figures.",
+    )
+    t.add_argument("--controller", default="pismc", help="pismc or ijc (default: %(default)s)")
+    t.add_argument("--steps", type=int, default=200, help="optimizer steps (default: %(default)s)")
+    t.add_argument("--batch", type=int, default=64, help="sampled plants per step (default: %(default)s)")
+    t.add_argument("--learning-rate", type=float, default=0.02,
+                   help="adam step in log-gain units (default: %(default)s)")
+    t.add_argument("--reduce", default="cvar", choices=["cvar", "mean"], help="batch reduction (default: %(default)s)")
+    t.add_argument("--alpha", type=float, default=0.1, help="CVaR level: the worst fraction (default: %(default)s)")
+    t.add_argument("--fixed-batch", action="store_true", help="one fixed batch instead of fresh plants each step")
+    t.add_argument("--tune-c3", action="store_true", help="also tune PISMC's surface weights c3")
+    t.add_argument("--uncertainty", metavar="SPEC.json", help="as for montecarlo (default: the paper's)")
+    t.add_argument("--gains", metavar="gains.json", help="start from these gains (default: the defaults)")
+    t.add_argument("--holdout", type=int, default=512, help="held-out plants for the evaluation (default: %(default)s)")
+    t.add_argument("--t-final", type=float, default=3.0, help="simulated time per sample, s (default: %(default)s)")
+    t.add_argument("--seed", type=int, default=0, help="jax.random seed (default: %(default)s)")
+    t.add_argument("--out", default="tune_out", help="output folder (default: %(default)s)")
+    t.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pkl")
+    t.add_argument("--baselines", default="",
+                   help="also run derivative-free baselines on the same cost and budget: cma-es,nelder-mead "
+                   "(needs the tune extra: cma, scipy)")  # fmt: skip
+    t.add_argument("--quiet", action="store_true", help="no progress bars")
+    t.set_defaults(func=_tune)
     b = sub.add_parser(
         "bench", add_help=False,  # --help goes to the suite, which lists its own options
         help="run the benchmark suite of a repository clone (python -m benchmarks); bench --help lists its options",

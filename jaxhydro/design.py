@@ -24,6 +24,7 @@ from jaxtyping import Array, Float
 
 from .pismc import PISMC
 from .plant import Plant
+from .switching import safe_norm
 from .rollout import SimResult, simulate
 
 
@@ -153,3 +154,30 @@ def hitting_report(plant, controller: PISMC, reference, result: SimResult) -> Hi
     n_out = jnp.sum(outside)
     frac = jnp.sum(outside & held) / jnp.maximum(n_out, 1)
     return HittingReport(n_outside=n_out.astype(float), fraction_held=frac, n_samples=jnp.sum(alive).astype(float))
+
+
+@eqx.filter_jit
+def sampled_loop_margin(plant: Plant, controller: PISMC, reference, ts, dt: float = 1e-3):
+    """The sampled loop's margin on the reference, docs/model.md 8 (an upper bound):
+
+        m = Ts rho / delta * ||B_r B_bar_r^-1||_2,    rho = gamma2 ||Xd|| + gamma3 ||Omega||
+
+    at the reference states Xd(t) for t in `ts` (on the sliding surface: Z = 0,
+    sigma = 0, so ||sigma|| + delta = delta), over both signs of U, P_L from the
+    reference state; the spectral norm bounds lambda_max. Returns the largest m
+    (traceable, differentiable). The true margin (||sigma|| > 0) is smaller.
+    """
+    width = controller.switching.width
+    n = plant.n_joints
+
+    def at(t):
+        xd, jd = controller.desired(t, reference)
+        rho = controller.gammas[1] * safe_norm(xd) + controller.gammas[2] * safe_norm(controller.omega(xd, jd))
+        lam = []
+        for s in (1.0, -1.0):
+            _, b_r = plant.drift_and_input_matrix(xd, jnp.full(n, s, xd.dtype))
+            g = b_r @ controller.b_bar_inv  # |lambda_max| <= ||g||_2, differentiable through eigvalsh
+            lam.append(jnp.sqrt(jnp.linalg.eigvalsh(g.T @ g)[-1]))
+        return dt * rho / width * jnp.maximum(*lam)
+
+    return jnp.max(jax.vmap(at)(jnp.asarray(ts)))

@@ -107,10 +107,14 @@ def error_envelopes(t, bands: dict, path=None, title="Tracking error over the sa
     n = next(iter(bands.values())).shape[-1]
     fig = Figure(figsize=(8, 2.6 * n))
     axes = np.atleast_1d(fig.subplots(n, 1, sharex=True))
+    colors, used = {}, set()
+    for i, name in enumerate(bands):  # the controller's colour, or the next free one
+        c = _style(name.upper()).get("color")
+        colors[name] = c if c and c not in used else f"C{i + 4}"
+        used.add(colors[name])
     for j, ax in enumerate(axes):
         for name, (lo, mid, hi) in bands.items():
-            st = _style(name.upper())
-            color = st.get("color")
+            color = colors[name]
             ax.fill_between(t, 1e3 * lo[:, j], 1e3 * hi[:, j], alpha=0.25, color=color, lw=0)
             ax.plot(t, 1e3 * mid[:, j], label=f"{name} median (band 5-95 %)", color=color, lw=1.0)
         ax.set_ylabel(f"e{j + 1} (mrad)")
@@ -172,6 +176,25 @@ def bars(labels, values, path=None, xlabel="change of the mean worst-joint RMS e
     ax.axvline(0, color="k", lw=0.6)
     ax.set_xlabel(xlabel)
     ax.grid(alpha=0.3, axis="x")
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def curves(series: dict, path=None, xlabel="", ylabel="", title=None, logy=True):
+    """series: name -> (x, y), drawn as lines (log y by default)."""
+    fig = Figure(figsize=(7, 4))
+    ax = fig.subplots()
+    for name, (x, y) in series.items():
+        if len(x):
+            ax.plot(x, y, marker="o" if len(x) < 30 else None, ms=3, label=name)
+    if logy:
+        ax.set_yscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
     if title:
         ax.set_title(title)
     fig.tight_layout()

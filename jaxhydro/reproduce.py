@@ -43,17 +43,24 @@ def _f(x):
     return np.asarray(x).tolist()
 
 
-def run(out_dir="reproduce_out", log=print) -> dict:
-    """Run the study, write figures and JSON into out_dir, return the report dict."""
+def run(out_dir="reproduce_out", log=print, gains: dict | None = None) -> dict:
+    """Run the study, write figures and JSON into out_dir, return the report dict.
+
+    gains: {"pismc": {...}, "ijc": {...}} gains files' contents (`jaxhydro tune`); left
+    out, the defaults of docs/model.md 5-6. The unit-vector run uses PISMC's poles and gammas.
+    """
+    gains = gains or {}
+    kw = {c: {k: v for k, v in gains.get(c, {}).items() if k != "controller"} for c in ("pismc", "ijc")}
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     ref = CycloidalReference(**PAPER_MOTION)
     plant = default_plant(payload=0.0)
     ctrls = {
-        "PISMC": PISMC.design(plant, ref),
-        "IJC": IJC.design(plant, ref),
-        "PISMC unit-vector": PISMC.design(plant, ref, switching="unit"),
+        "PISMC": PISMC.design(plant, ref, **kw["pismc"]),
+        "IJC": IJC.design(plant, ref, **kw["ijc"]),
+        "PISMC unit-vector": PISMC.design(plant, ref, switching="unit",
+                                          **{k: v for k, v in kw["pismc"].items() if k != "delta"}),
     }
     log("jaxhydro reproduce: default 3-DOF arm, paper motion, 1 kHz sampled loop, RK4 plant steps")
     runs = {name: _batched(plant, c, ref, PAYLOADS) for name, c in ctrls.items()}
@@ -64,7 +71,7 @@ def run(out_dir="reproduce_out", log=print) -> dict:
     worst = design.uncertainty_bounds(plant, ctrls["PISMC"], ref, payloads=np.linspace(0, 10, 11), signs="all")
     g_cert = design.certified_gammas(ctrls["PISMC"], bounds)
     g_paper = design.certified_gammas(ctrls["PISMC"], bounds, paper=True)
-    ctrls["PISMC certified"] = PISMC.design(plant, ref, gammas=g_cert)
+    ctrls["PISMC certified"] = PISMC.design(plant, ref, **{**kw["pismc"], "gammas": g_cert})
     runs["PISMC certified"] = _batched(plant, ctrls["PISMC certified"], ref, PAYLOADS)
     log(f"  bounds and certified run done ({time.perf_counter() - start:.1f} s)")
 
@@ -138,8 +145,8 @@ def run(out_dir="reproduce_out", log=print) -> dict:
     }
     report = dict(
         setup=dict(motion=PAPER_MOTION, t_final_s=T_FINAL, dt_s=DT, payloads_kg=list(PAYLOADS),
-                   pismc=dict(poles=[-80, -100, -120], gammas=[1e3, 1e5, 1e5], delta=2e4),
-                   ijc=dict(poles=[-70, -87.5, -105])),
+                   pismc=kw["pismc"] or dict(poles=[-80, -100, -120], gammas=[1e3, 1e5, 1e5], delta=2e4),
+                   ijc=kw["ijc"] or dict(poles=[-70, -87.5, -105])),
         runs={name: {f"{xi:.0f}kg": summary(name, i) for i, xi in enumerate(PAYLOADS)} for name in runs},
         ratio_ijc_over_pismc_rms={f"{xi:.0f}kg": _f(rms("IJC", i) / rms("PISMC", i)) for i, xi in enumerate(PAYLOADS)},
         chattering_total_variation_v={

@@ -73,8 +73,12 @@ class SampleRollout(eqx.Module):
             spec = None
         return cls(plant, controller, reference, x0, max_error, cfg, spec)
 
+    def plant_for(self, values: dict):
+        """The sample's plant."""
+        return parameters.apply(self.plant, values)
+
     def __call__(self, values: dict):
-        p = parameters.apply(self.plant, values)
+        p = self.plant_for(values)
         if self.spec is None:
             return simulate_reference(p, self.controller, self.reference, self.x0, self.max_error, self.cfg)
         return simulate_fast(p, self.controller, self.reference, self.x0, self.max_error, self.cfg, self.spec)

@@ -76,11 +76,13 @@ def _evaluate(rollout, uncertainty, draws, objective):
 
 
 class _Hashable:
-    """An Uncertainty as a static (hashable) field."""
+    """An Uncertainty as a static (hashable) field, keyed by what `values` depends on (the
+    names and the relative and per_joint flags, not the ranges: one compiled program
+    serves uncertainties that differ only there)."""
 
     def __init__(self, unc):
         self.unc = unc
-        self.key = repr(unc.to_json())
+        self.key = repr([(n, d.relative, d.per_joint) for n, d in unc.dists.items()])
 
     def __hash__(self):
         return hash(self.key)

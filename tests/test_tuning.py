@@ -1,0 +1,92 @@
+"""Gain tuning: the parameterisation, the guards, checkpoints and resume, the margin."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+import jaxhydro as jh
+from jaxhydro import design
+from jaxhydro.reproduce import PAPER_MOTION
+from jaxhydro.studies import Uncertainty, Uniform, gains, tuning
+
+REF = jh.CycloidalReference(**PAPER_MOTION)
+KW = dict(batch=2, t_final=0.2, eval_every=2, check_every=1, progress=False, log=lambda *_: None)
+
+
+def _same(a, b):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12 * float(np.max(np.abs(y))))
+
+
+def test_gains_round_trip_through_design_and_json(plant0):
+    g = tuning.initial_gains("pismc", plant0, REF, tune_c3=True)
+    a, b = g.design(plant0, REF), jh.PISMC.design(plant0, REF)
+    _same(a, b)
+    _same(a, gains.design("pismc", plant0, REF, gains.check(g.to_json())))  # the file's form designs the same
+    ijc = tuning.initial_gains("ijc", plant0, REF)
+    np.testing.assert_allclose(ijc.values()["poles"], np.broadcast_to([-70, -87.5, -105], (3, 3)))
+    with pytest.raises(ValueError, match="real and negative"):
+        tuning.initial_gains("pismc", plant0, REF, {"poles": [-80, -100, 5]})
+
+
+def test_margin_predicts_the_chattering_boundary(plant0, plant10):
+    """docs/model.md 8: m rises with gamma2 and 1/delta; the loop chatters past about 2.2
+    (gamma2 = 1.3e5 chatters at 10 kg, 1e5 and 1.2e5 do not)."""
+    ts = jnp.linspace(0.0, 3.0, 31)
+    m = {g2: float(design.sampled_loop_margin(plant10, jh.PISMC.design(plant0, REF, gammas=(1e3, g2, 1e5)), REF, ts))
+         for g2 in (1e5, 1.2e5, 1.3e5)}  # fmt: skip
+    assert m[1e5] < m[1.2e5] < 2.2 < m[1.3e5]
+    np.testing.assert_allclose(m[1.3e5] / m[1e5], 1.3, rtol=0.05)  # rho is nearly gamma2 ||Xd||
+    half = float(design.sampled_loop_margin(plant10, jh.PISMC.design(plant0, REF, delta=4e4), REF, ts))
+    np.testing.assert_allclose(half, m[1e5] / 2, rtol=1e-12)  # m ~ 1 / delta
+
+
+def test_tune_never_returns_worse_than_its_start_and_resumes(plant0, tmp_path):
+    unc = Uncertainty.paper_default()
+    full = tuning.tune(plant0, "pismc", REF, unc, steps=4, out=tmp_path / "a", **KW)
+    assert full.best_eval <= full.start_eval and len(full.history) == 4
+    assert all(np.isfinite(h["cost"]) for h in full.history)
+    assert all("directional_check" in h for h in full.history if h["accepted"])
+    part = tuning.tune(plant0, "pismc", REF, unc, steps=2, out=tmp_path / "b", checkpoint_every=1, **KW)
+    assert len(part.history) == 2
+    resumed = tuning.tune(plant0, "pismc", REF, unc, steps=4, out=tmp_path / "b", resume=True, **KW)
+    assert [h["cost"] for h in resumed.history] == [h["cost"] for h in full.history]  # as if never stopped
+    assert resumed.gains.to_json() == full.gains.to_json()
+
+
+def test_non_finite_steps_are_rejected_and_the_start_kept(plant0):
+    # every sample fails (supply pressure far below the load) and a failed sample costs NaN
+    unc = Uncertainty({**Uncertainty.paper_default().dists, "Ps": Uniform(0.001, 0.002, relative=True)})
+    res = tuning.tune(plant0, "pismc", REF, unc, steps=5, max_rejections=3, cost=tuning.Cost(failure_cost=np.nan),
+                      **KW)  # fmt: skip
+    assert [h["accepted"] for h in res.history] == [False] * 3
+    assert all(h["reason"] == "non-finite cost or gradient" for h in res.history)
+    assert "stopped after 3 rejected steps" in res.warnings[-1]
+    assert res.gains.to_json() == res.start.to_json()
+
+
+def test_baselines_spend_their_budget_on_the_same_cost(plant0):
+    from jaxhydro.studies.worstcase import _Hashable, _Values
+
+    unc = Uncertainty.paper_default()
+    g0 = tuning.initial_gains("pismc", plant0, REF)
+    ro = tuning.SampleRollout.build(plant0, g0.design(plant0, REF), REF, unc, 0.2, 1e-3, save_every=200,
+                                    checkpoint=True)  # fmt: skip
+    obj = tuning.Objective(ro, REF, plant0, _Values(_Hashable(unc), plant0), tuning.Cost(), 0.2,
+                           jnp.linspace(0.0, 0.2, 61))  # fmt: skip
+    draws = unc.draws(jax.random.PRNGKey(0), np.arange(2), plant0)
+    out = tuning.baselines(obj, g0, draws, budget_rollouts=24, log=lambda *_: None)
+    start = float(eqx_call(obj, g0, draws))
+    for m, r in out.items():
+        assert r["evaluations"] == 12, m  # 24 rollouts / batch 2
+        assert r["best_cost"] <= start
+        again = tuning.initial_gains("pismc", plant0, REF, r["gains"])
+        assert float(eqx_call(obj, again, draws)) == pytest.approx(r["best_cost"], rel=1e-9)
+
+
+def eqx_call(obj, g, draws):
+    import equinox as eqx
+
+    return eqx.filter_jit(obj)(g, draws)[0]
