@@ -68,14 +68,9 @@ def test_non_finite_steps_are_rejected_and_the_start_kept(plant0):
 
 
 def test_baselines_spend_their_budget_on_the_same_cost(plant0):
-    from jaxhydro.studies.worstcase import _Hashable, _Values
-
     unc = Uncertainty.paper_default()
     g0 = tuning.initial_gains("pismc", plant0, REF)
-    ro = tuning.SampleRollout.build(plant0, g0.design(plant0, REF), REF, unc, 0.2, 1e-3, save_every=200,
-                                    checkpoint=True)  # fmt: skip
-    obj = tuning.Objective(ro, REF, plant0, _Values(_Hashable(unc), plant0), tuning.Cost(), 0.2,
-                           jnp.linspace(0.0, 0.2, 61))  # fmt: skip
+    obj = tuning.make_objective(plant0, g0, REF, unc, t_final=0.2)
     draws = unc.draws(jax.random.PRNGKey(0), np.arange(2), plant0)
     out = tuning.baselines(obj, g0, draws, budget_rollouts=24, log=lambda *_: None)
     start = float(eqx_call(obj, g0, draws))

@@ -198,6 +198,23 @@ class Objective(eqx.Module):
         return total, aux
 
 
+def make_objective(plant, gains, reference, uncertainty, t_final=3.0, dt=1e-3, cost: Cost | None = None) -> Objective:
+    """The batch cost `objective(gains, draws) -> (cost, aux)` of `tune`, for gains of the
+    kind of `gains` (the start), plants from `uncertainty` around the nominal `plant`."""
+    from .worstcase import _Hashable, _Values
+
+    n_steps = int(round(t_final / dt))
+    ro = SampleRollout.build(plant, gains.design(plant, reference), reference, uncertainty, t_final, dt,
+                             save_every=n_steps, checkpoint=True)  # fmt: skip
+    return Objective(ro, reference, plant, _Values(_Hashable(uncertainty), plant), cost if cost is not None else Cost(),
+                     float(t_final), jnp.linspace(0.0, t_final, 61))  # fmt: skip
+
+
+def evaluation_draws(uncertainty, plant, seed, batch):
+    """The fixed evaluation batch `tune` scores gains on (seed as given to `tune`)."""
+    return uncertainty.draws(jax.random.fold_in(jax.random.PRNGKey(seed), 1), np.arange(batch), plant)
+
+
 @eqx.filter_jit
 def value_and_grad(objective: Objective, gains, draws):
     return eqx.filter_value_and_grad(objective, has_aux=True)(gains, draws)
@@ -238,18 +255,11 @@ def tune(plant, controller: str, reference, uncertainty, *, optimizer=None, step
                         ("checkpoint_every", checkpoint_every, 1)):  # fmt: skip
         if not isinstance(v, (int, np.integer)) or v < lo:
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
-    from .worstcase import _Hashable, _Values
-
-    cost = cost if cost is not None else Cost()
     optimizer = optax.chain(optax.clip_by_global_norm(clip), optimizer or optax.adam(0.02))
     gains0 = initial_gains(controller, plant, reference, init, tune_c3)
-    ctrl0 = gains0.design(plant, reference)
-    n_steps = int(round(t_final / dt))
-    ro = SampleRollout.build(plant, ctrl0, reference, uncertainty, t_final, dt, save_every=n_steps, checkpoint=True)
-    objective = Objective(ro, reference, plant, _Values(_Hashable(uncertainty), plant), cost, float(t_final),
-                          jnp.linspace(0.0, t_final, 61))  # fmt: skip
+    objective = make_objective(plant, gains0, reference, uncertainty, t_final, dt, cost)
     key = jax.random.PRNGKey(seed)
-    eval_draws = uncertainty.draws(jax.random.fold_in(key, 1), np.arange(eval_batch or batch), plant)
+    eval_draws = evaluation_draws(uncertainty, plant, seed, eval_batch or batch)
     fixed = uncertainty.draws(jax.random.fold_in(key, 2), np.arange(batch), plant)
 
     def batch_draws(k):
@@ -471,15 +481,9 @@ def _compare(plant, controller, reference, uncertainty, res, batch, seed, t_fina
     """The gradient run against the baselines at an equal budget of forward-rollout
     equivalents, on the tuner's evaluation batch; writes out/baselines.json and a figure."""
     from .. import plotting
-    from .worstcase import _Hashable, _Values
 
-    n_steps = int(round(t_final / dt))
-    ctrl0 = res.start.design(plant, reference)
-    ro = SampleRollout.build(plant, ctrl0, reference, uncertainty, t_final, dt, save_every=n_steps, checkpoint=True)
-    objective = Objective(ro, reference, plant, _Values(_Hashable(uncertainty), plant), cost or Cost(),
-                          float(t_final), jnp.linspace(0.0, t_final, 61))  # fmt: skip
-    key = jax.random.PRNGKey(seed)
-    draws = uncertainty.draws(jax.random.fold_in(key, 1), np.arange(batch), plant)  # the evaluation batch
+    objective = make_objective(plant, res.start, reference, uncertainty, t_final, dt, cost)
+    draws = evaluation_draws(uncertainty, plant, seed, batch)
     ratio = gradient_cost_ratio(objective, res.start, draws)
     budget = int(len(res.history) * batch * ratio)
     log(f"  baselines: gradient/forward ratio {ratio:.2f}, budget {budget} forward rollouts each")
