@@ -3,7 +3,6 @@ processes, and the gradient studies (short horizons: the physics bars are benchm
 
 import json
 import os
-import pathlib
 import signal
 import socket
 import subprocess
