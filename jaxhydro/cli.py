@@ -14,10 +14,7 @@ def _reproduce(args) -> int:
     from .studies import gains as gains_lib
 
     try:
-        given = {}
-        for path in args.gains or []:
-            g = gains_lib.load(path)
-            given[g["controller"]] = g
+        given = gains_lib.load_by_controller(args.gains)
     except ValueError as exc:
         print(f"jaxhydro reproduce: {exc}", file=sys.stderr)
         return 2
@@ -44,10 +41,7 @@ def _montecarlo(args) -> int:
         for c in names:
             if c not in gains_lib.CONTROLLERS:
                 raise ValueError(f"--controllers: unknown controller {c!r}; choose from {sorted(gains_lib.CONTROLLERS)}")
-        given = {}
-        for path in args.gains or []:
-            g = gains_lib.load(path)
-            given[g["controller"]] = g
+        given = gains_lib.load_by_controller(args.gains)
         unused = set(given) - set(names)
         if unused:
             raise ValueError(f"--gains given for {sorted(unused)}, which --controllers does not run")

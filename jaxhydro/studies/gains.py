@@ -29,6 +29,15 @@ def load(path) -> dict:
     return check(gains, str(path))
 
 
+def load_by_controller(paths) -> dict:
+    """Several gains files (the CLI's repeated --gains) as {controller: gains}."""
+    out = {}
+    for path in paths or []:
+        g = load(path)
+        out[g["controller"]] = g
+    return out
+
+
 def check(gains: dict, where: str = "gains") -> dict:
     if not isinstance(gains, dict) or gains.get("controller") not in CONTROLLERS:
         raise ValueError(f"{where}: 'controller' must be one of {sorted(CONTROLLERS)}")

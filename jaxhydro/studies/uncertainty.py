@@ -54,6 +54,13 @@ class Distribution:
 
     kind = ""  # the JSON "dist" name
 
+    def _set(self, relative, per_joint, **numbers):
+        """Fill the frozen fields: each number checked finite, the flags as bools."""
+        for field, v in numbers.items():
+            object.__setattr__(self, field, _number(self.kind, field, v))
+        object.__setattr__(self, "relative", bool(relative))
+        object.__setattr__(self, "per_joint", bool(per_joint))
+
     def draw(self, key, shape):
         """Samples in the distribution's own units (a factor when relative)."""
         raise NotImplementedError
@@ -81,10 +88,7 @@ class Uniform(Distribution):
     kind = "uniform"
 
     def __init__(self, low, high, relative=False, per_joint=False):
-        object.__setattr__(self, "low", _number("uniform", "low", low))
-        object.__setattr__(self, "high", _number("uniform", "high", high))
-        object.__setattr__(self, "relative", bool(relative))
-        object.__setattr__(self, "per_joint", bool(per_joint))
+        self._set(relative, per_joint, low=low, high=high)
         if not self.low < self.high:
             raise ValueError(f"uniform: low must be < high, got low={self.low:g}, high={self.high:g}")
 
@@ -107,10 +111,7 @@ class Normal(Distribution):
     kind = "normal"
 
     def __init__(self, mean, std, relative=False, per_joint=False):
-        object.__setattr__(self, "mean", _number("normal", "mean", mean))
-        object.__setattr__(self, "std", _number("normal", "std", std))
-        object.__setattr__(self, "relative", bool(relative))
-        object.__setattr__(self, "per_joint", bool(per_joint))
+        self._set(relative, per_joint, mean=mean, std=std)
         if self.std < 0:
             raise ValueError(f"normal: std must be >= 0, got {self.std:g}")
 
@@ -133,10 +134,7 @@ class LogNormal(Distribution):
     kind = "lognormal"
 
     def __init__(self, median, sigma, relative=False, per_joint=False):
-        object.__setattr__(self, "median", _number("lognormal", "median", median))
-        object.__setattr__(self, "sigma", _number("lognormal", "sigma", sigma))
-        object.__setattr__(self, "relative", bool(relative))
-        object.__setattr__(self, "per_joint", bool(per_joint))
+        self._set(relative, per_joint, median=median, sigma=sigma)
         if not self.median > 0:
             raise ValueError(f"lognormal: median must be > 0, got {self.median:g}")
         if self.sigma < 0:
