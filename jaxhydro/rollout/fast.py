@@ -55,24 +55,41 @@ def rk4_period(kern: PlantKernel, x, u, h, first_terms):
     return tuple(a + h * t for a, t in zip(x, total))
 
 
+def _segment_length(count: int) -> int:
+    """The divisor of count nearest sqrt(count) (0 if none lies within a factor 2 of it)."""
+    root = math.sqrt(count)
+    divisors = [d for d in range(1, count + 1) if count % d == 0 and root / 2 <= d <= 2 * root]
+    return min(divisors, key=lambda d: abs(d - root), default=0)
+
+
 def _run(step, carry, k_start, count: int, checkpoint: bool):
     """`count` steps from index k_start, outputs dropped. With `checkpoint`: about
-    sqrt(count) rematerialised segments of about sqrt(count) steps (and the
-    remainder), so reverse mode stores O(sqrt(count)) states."""
-    ks = k_start + jnp.arange(count)
-    length = max(1, round(math.sqrt(count)))
-    if not checkpoint or length < 2:
-        return jax.lax.scan(step, carry, ks)[0]
+    sqrt(count) rematerialised segments of about sqrt(count) steps, so reverse mode
+    stores O(sqrt(count)) states (besides one per saved block, like the records). The segments tile the count exactly where a divisor
+    allows (1000 = 40 x 25, 3000 = 60 x 50); otherwise the last segment runs past the
+    end with its extra steps masked out. Either way the step is traced once: a
+    separate remainder loop would trace it twice and double the compile time."""
+    run = lambda c, ks: jax.lax.scan(step, c, ks)[0]
+    if not checkpoint:
+        return run(carry, k_start + jnp.arange(count))
+    if count < 4:  # short blocks (save_every < 4): each block one rematerialised unit
+        return jax.checkpoint(run)(carry, k_start + jnp.arange(count))
+    length = _segment_length(count)
+    masked = length == 0
+    if masked:
+        length = max(2, round(math.sqrt(count)))
+    number = -(-count // length)
+    ks = k_start + jnp.arange(number * length)
+
+    def body(c, k):
+        new = step(c, k)[0]
+        return (_map(lambda a, b: where(k < k_start + count, a, b), new, c) if masked else new), None
 
     @jax.checkpoint
     def segment(c, k_seg):
-        return jax.lax.scan(step, c, k_seg)[0], None
+        return jax.lax.scan(body, c, k_seg)[0], None
 
-    number = count // length
-    carry = jax.lax.scan(segment, carry, ks[: number * length].reshape(number, length))[0]
-    if count > number * length:  # the remainder (traces the step a second time)
-        carry = jax.lax.scan(step, carry, ks[number * length :])[0]
-    return carry
+    return jax.lax.scan(segment, carry, ks.reshape(number, length))[0]
 
 
 @eqx.filter_jit

@@ -217,7 +217,15 @@ def evaluation_draws(uncertainty, plant, seed, batch):
 
 @eqx.filter_jit
 def value_and_grad(objective: Objective, gains, draws):
+    """((cost, aux), gradient) of `objective` at gains: one compiled program per objective
+    structure (objectives built with the same settings share it)."""
     return eqx.filter_value_and_grad(objective, has_aux=True)(gains, draws)
+
+
+@eqx.filter_jit
+def forward(objective: Objective, gains, draws):
+    """(cost, aux) of `objective` at gains, compiled like `value_and_grad`."""
+    return objective(gains, draws)
 
 
 def _finite(tree) -> bool:
@@ -412,7 +420,7 @@ def run(plant, controller, reference, uncertainty, out, *, steps=200, batch=64, 
 # --- derivative-free baselines on the same cost ---------------------------------------
 def gradient_cost_ratio(objective: Objective, gains, draws, repeats=3) -> float:
     """Measured time of one value-and-gradient over time of one forward cost, same batch."""
-    fwd = eqx.filter_jit(objective)
+    fwd = lambda g, d: forward(objective, g, d)
     jax.block_until_ready(fwd(gains, draws))
     jax.block_until_ready(value_and_grad(objective, gains, draws))
 
@@ -435,7 +443,7 @@ def baselines(objective: Objective, gains0, draws, budget_rollouts: int, *, meth
     from jax.flatten_util import ravel_pytree
 
     flat0, unravel = ravel_pytree(gains0)
-    fwd = eqx.filter_jit(objective)
+    fwd = lambda g, d: forward(objective, g, d)
     k = len(next(iter(draws.values())))
     n_evals = max(1, budget_rollouts // k)
     out = {}
