@@ -32,7 +32,9 @@ def _assert_metrics_equal(a, b, rtol):
         if a[n].dtype.kind in "biu":
             np.testing.assert_array_equal(a[n], b[n], err_msg=n)
         else:
-            np.testing.assert_allclose(a[n], b[n], rtol=rtol, atol=1e-300, err_msg=n)
+            # a float32 field (the saved error) can round a 1e-16 difference to one ulp apart
+            tol = max(rtol, 2 * float(np.finfo(a[n].dtype).eps))
+            np.testing.assert_allclose(a[n], b[n], rtol=tol, atol=1e-300, err_msg=n)
 
 
 def test_same_seed_same_results_and_chunking_does_not_matter(plant0, pismc):
@@ -179,15 +181,17 @@ def test_sensitivity_matches_central_differences_and_ascent_never_loses(plant0, 
     unc = Uncertainty.paper_default()
     ro = worstcase.gradient_rollout(plant0, pismc["pismc"], REF, unc, T_SHORT)
     draws = unc.draws(jax.random.PRNGKey(0), np.arange(5), plant0)
-    rows = worstcase.sensitivity(ro, unc, draws, batch=3)  # two batches (one padded), one compiled shape
+    # two batches (one padded), one compiled shape; batch 4 and T_SHORT as in notebook 02's small
+    # version, which then loads this compiled program from the run's XLA cache
+    rows = worstcase.sensitivity(ro, unc, draws, batch=4)
     assert [abs(r["effect_rad"]) for r in rows] == sorted((abs(r["effect_rad"]) for r in rows), reverse=True)
     for r in rows:
         if r["parameter"] in ("payload", "Kt"):
             h = 1e-4 * r["spread"]
-            up = worstcase.mean_rms(ro, unc, draws, {r["parameter"]: h}, batch=3)
-            down = worstcase.mean_rms(ro, unc, draws, {r["parameter"]: -h}, batch=3)
+            up = worstcase.mean_rms(ro, unc, draws, {r["parameter"]: h}, batch=4)
+            down = worstcase.mean_rms(ro, unc, draws, {r["parameter"]: -h}, batch=4)
             assert r["gradient"] == pytest.approx((up - down) / (2 * h), rel=1e-4)
-    wc = worstcase.worst_case(ro, unc, {n: v[:3] for n, v in draws.items()}, steps=3)
+    wc = worstcase.worst_case(ro, unc, {n: v[:4] for n, v in draws.items()}, steps=3)
     start = wc["history"][0]
     assert np.all(wc["objective"] >= start) and np.all(np.isfinite(wc["objective"]))
     assert wc["objective"].max() > start.max()  # the ascent found a worse plant

@@ -11,7 +11,8 @@ from jaxhydro.reproduce import PAPER_MOTION
 from jaxhydro.studies import Uncertainty, Uniform, gains, tuning
 
 REF = jh.CycloidalReference(**PAPER_MOTION)
-KW = dict(batch=2, t_final=0.2, eval_every=2, check_every=1, progress=False, log=lambda *_: None)
+KW = dict(batch=2, t_final=0.2,  # notebook 03's small sizes: it loads these programs from the XLA cache
+          eval_every=2, check_every=1, progress=False, log=lambda *_: None)
 
 
 def _same(a, b):
@@ -72,15 +73,9 @@ def test_baselines_spend_their_budget_on_the_same_cost(plant0):
     obj = tuning.make_objective(plant0, g0, REF, unc, t_final=0.2)
     draws = unc.draws(jax.random.PRNGKey(0), np.arange(2), plant0)
     out = tuning.baselines(obj, g0, draws, budget_rollouts=24, log=lambda *_: None)
-    start = float(eqx_call(obj, g0, draws))
+    start = float(tuning.forward(obj, g0, draws)[0])
     for m, r in out.items():
         assert r["evaluations"] == 12, m  # 24 rollouts / batch 2
         assert r["best_cost"] <= start
         again = tuning.initial_gains("pismc", plant0, REF, r["gains"])
-        assert float(eqx_call(obj, again, draws)) == pytest.approx(r["best_cost"], rel=1e-9)
-
-
-def eqx_call(obj, g, draws):
-    import equinox as eqx
-
-    return eqx.filter_jit(obj)(g, draws)[0]
+        assert float(tuning.forward(obj, again, draws)[0]) == pytest.approx(r["best_cost"], rel=1e-9)
