@@ -58,8 +58,9 @@ def test_physical_and_integrated_forms_agree(plant10):
     thm_dd0 = plant.physical_rhs(y0, input_signal(0.0)).reshape(n, 3)[:, 1]
     x0 = jnp.stack([thm0, thm_d0, thm_dd0], -1).reshape(-1)
     ts = jnp.linspace(0.0, 1.0, 101)
-    ys = _solve(lambda t, y, a: plant.physical_rhs(y, input_signal(t)), y0, ts).reshape(-1, n, 3)
-    xs = _solve(lambda t, x, a: plant.rhs(x, input_signal(t)), x0, ts).reshape(-1, n, 3)
+    # both forms in one solve (one compiled solver), each with its own state
+    both = lambda t, yx, a: (plant.physical_rhs(yx[0], input_signal(t)), plant.rhs(yx[1], input_signal(t)))
+    ys, xs = (z.reshape(-1, n, 3) for z in _solve(both, (y0, x0), ts))
     for k in (0, 1):  # motor angle, velocity
         scale = np.abs(ys[:, :, k]).max(axis=0)
         np.testing.assert_allclose(xs[:, :, k] / scale, ys[:, :, k] / scale, atol=1e-8)
@@ -76,7 +77,9 @@ def test_valve_law_never_nan(plant0):
     # drive every joint's load pressure to +-2 Ps through the motor acceleration state
     dm, jm = plant0.actuators.Dm, plant0.actuators.Jm
     rhs = jax.jit(jh.plant_rhs)
-    jac = jax.jit(jax.jacfwd(jh.plant_rhs, argnums=(1, 2)))
+    # the Jacobian of the right-hand side the rollout differentiates (the kernel's; the
+    # reference valve law's derivative is checked at the end)
+    jac = jax.jit(jax.jacfwd(kernel_rhs, argnums=(1, 2)))
     for target in (2.0, -2.0, 1.0, 0.999999):
         thm_dd = (target * plant0.actuators.Ps - p_l) * dm / jm
         xs = x.reshape(3, 3).at[:, 2].set(thm_dd).reshape(-1)
