@@ -104,6 +104,9 @@ def uncertainty_bounds(
             # save_every=1 and slice: the same compiled rollout as a plain simulate call
             res = simulate(plant.with_payload(xi), controller, reference, t_final, dt)
             sign_sets.append(jnp.sign(res.u[::stride])[:, None, :])  # (T, 1 pattern, N)
+    # every sign set as (T, 2^N, N) (a closed-loop pattern repeated: the extremes are the
+    # same), so one compiled _bounds_at serves both kinds of study
+    sign_sets = [jnp.broadcast_to(s, (len(ts), 2**n, n)) for s in sign_sets]
     a, b, m = zip(*(_bounds_at(plant.with_payload(xi), controller, xs, s) for xi, s in zip(payloads, sign_sets)))
     a, b, m = jnp.stack(a), jnp.stack(b), jnp.stack(m)
     return UncertaintyBounds(
@@ -137,10 +140,17 @@ class HittingReport(eqx.Module):
     n_samples: Float[Array, ""]
 
 
-@eqx.filter_jit
 def hitting_report(plant, controller: PISMC, reference, result: SimResult) -> HittingReport:
     """Evaluate the hitting condition (34) at every saved sample of `result` up to t_stop."""
+    width = controller.switching.width
+    # sigma' does not depend on the switching function: without it, one compiled program
+    # serves the boundary-layer and the unit-vector controllers alike
+    controller = eqx.tree_at(lambda c: c.switching, controller, None)
+    return _hitting(plant, controller, reference, result, width)
 
+
+@eqx.filter_jit
+def _hitting(plant, controller: PISMC, reference, result: SimResult, width) -> HittingReport:
     def at(t, x, u, sigma):
         xd, jd = controller.desired(t, reference)
         xs = xd.reshape(-1, 3)
@@ -150,7 +160,7 @@ def hitting_report(plant, controller: PISMC, reference, result: SimResult) -> Hi
 
     held = jax.vmap(at)(result.t, result.x, result.u, result.sigma)
     alive = result.ok | (result.t < result.t_stop)  # samples before the first failure
-    outside = alive & (jnp.linalg.norm(result.sigma, axis=-1) > controller.switching.width)
+    outside = alive & (jnp.linalg.norm(result.sigma, axis=-1) > width)
     n_out = jnp.sum(outside)
     frac = jnp.sum(outside & held) / jnp.maximum(n_out, 1)
     return HittingReport(n_outside=n_out.astype(float), fraction_held=frac, n_samples=jnp.sum(alive).astype(float))

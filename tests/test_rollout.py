@@ -225,3 +225,16 @@ def test_entry_point_checks_argument_kinds_and_accepts_0d_times(plant0, pismc):
     a = jh.simulate(plant0, pismc, REF, t_final=jnp.array(T_SHORT), dt=np.float64(1e-3))
     b = jh.simulate(plant0, pismc, REF, t_final=T_SHORT)
     np.testing.assert_array_equal(a.q, b.q)
+
+
+def test_bounds_over_all_sign_patterns_contain_the_closed_loop_ones(plant0, pismc):
+    """docs/model.md 5: the closed loop's sgn(U) is one of the 2^N patterns, so the worst
+    pattern gives alpha, beta at least and mu at most those of the closed loop."""
+    kw = dict(payloads=[0.0, 10.0], t_final=T_SHORT, n_times=11)
+    closed = design.uncertainty_bounds(plant0, pismc, REF, **kw)
+    every = design.uncertainty_bounds(plant0, pismc, REF, signs="all", **kw)
+    assert np.all(every.alpha_per_payload >= closed.alpha_per_payload - 1e-15)
+    assert np.all(every.beta_per_payload >= closed.beta_per_payload - 1e-15)
+    assert np.all(every.mu_per_payload <= closed.mu_per_payload + 1e-15)
+    assert np.all(every.mu_per_payload < closed.mu_per_payload)  # mu depends on sgn(U) (P_L in B_r)
+    assert float(closed.mu_per_payload[1]) < float(closed.mu_per_payload[0])  # designed at 0 kg: 10 kg erodes mu
