@@ -22,6 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .kernels.arm import ArmSpec, UnsupportedArm
+from .kernels.plant import PlantKernel
 from .pismc import PISMC
 from .plant import Plant
 from .switching import safe_norm
@@ -146,16 +148,27 @@ def hitting_report(plant, controller: PISMC, reference, result: SimResult) -> Hi
     # sigma' does not depend on the switching function: without it, one compiled program
     # serves the boundary-layer and the unit-vector controllers alike
     controller = eqx.tree_at(lambda c: c.switching, controller, None)
-    return _hitting(plant, controller, reference, result, width)
+    spec = None  # X' from the fast kernel where it applies (it compiles in a sixth of the time)
+    if isinstance(plant, Plant):
+        try:
+            spec = ArmSpec.from_arm(plant.arm, plant.gravity)
+        except UnsupportedArm:
+            pass
+    return _hitting(plant, controller, reference, result, width, spec)
 
 
 @eqx.filter_jit
-def _hitting(plant, controller: PISMC, reference, result: SimResult, width) -> HittingReport:
+def _hitting(plant, controller: PISMC, reference, result: SimResult, width, spec) -> HittingReport:
+    def rhs(x, u):  # u: the applied input (within the valve limit), as saved
+        if spec is None:
+            return plant.rhs(x, u)
+        return jnp.stack(PlantKernel.build(plant, spec).rhs(tuple(x), tuple(u)))
+
     def at(t, x, u, sigma):
         xd, jd = controller.desired(t, reference)
         xs = xd.reshape(-1, 3)
         xd_dot = jnp.stack([xs[:, 1], xs[:, 2], jd], -1).reshape(-1)
-        s_dot = controller.sigma_rate(x, plant.rhs(x, u), xd, xd_dot)
+        s_dot = controller.sigma_rate(x, rhs(x, u), xd, xd_dot)
         return sigma @ s_dot < 0
 
     held = jax.vmap(at)(result.t, result.x, result.u, result.sigma)
