@@ -52,10 +52,29 @@ class UncertaintyBounds(eqx.Module):
         return jnp.min(self.mu_per_payload)
 
 
-def _pointwise(plant: Plant, ctrl: PISMC, x, sgn_u):
+def _fast_spec(plant):
+    """The fast kernel's ArmSpec for plant, or None where the kernel does not apply."""
+    if isinstance(plant, Plant):
+        try:
+            return ArmSpec.from_arm(plant.arm, plant.gravity)
+        except UnsupportedArm:
+            pass
+    return None
+
+
+def _drift_and_input_matrix(plant, spec, x, u):
+    """`Plant.drift_and_input_matrix` on the fast kernel where it applies (spec not None):
+    the same values, a sixth of the compile time."""
+    if spec is None:
+        return plant.drift_and_input_matrix(x, u)
+    f_r, b_r = PlantKernel.build(plant, spec).drift_and_input_matrix(tuple(x), tuple(u))
+    return jnp.stack(f_r), jnp.array(b_r)
+
+
+def _pointwise(plant: Plant, ctrl: PISMC, x, sgn_u, spec=None):
     """(||H X|| / ||X||, ||E||, mu) at one state and one sign pattern of U."""
     b_inv = jnp.linalg.inv(ctrl.b_bar_r)
-    f_r, b_r = plant.drift_and_input_matrix(x, sgn_u)
+    f_r, b_r = _drift_and_input_matrix(plant, spec, x, sgn_u)
     hx = b_inv @ (f_r - ctrl.a_bar_r @ x)
     e = b_inv @ b_r - jnp.eye(len(sgn_u), dtype=x.dtype)
     cb = ctrl.cb
@@ -65,10 +84,10 @@ def _pointwise(plant: Plant, ctrl: PISMC, x, sgn_u):
 
 
 @eqx.filter_jit
-def _bounds_at(plant, controller, xs, signs):
+def _bounds_at(plant, controller, xs, signs, spec):
     """Worst (alpha, beta, mu) over states xs (T, 3N) and sign patterns signs (T or 1, P, N)."""
     signs = jnp.broadcast_to(signs, (xs.shape[0],) + signs.shape[-2:])
-    f = jax.vmap(jax.vmap(lambda x, s: _pointwise(plant, controller, x, s), (None, 0)))
+    f = jax.vmap(jax.vmap(lambda x, s: _pointwise(plant, controller, x, s, spec), (None, 0)))
     a, b, m = f(xs, signs)
     return a.max(), b.max(), m.min()
 
@@ -109,7 +128,8 @@ def uncertainty_bounds(
     # every sign set as (T, 2^N, N) (a closed-loop pattern repeated: the extremes are the
     # same), so one compiled _bounds_at serves both kinds of study
     sign_sets = [jnp.broadcast_to(s, (len(ts), 2**n, n)) for s in sign_sets]
-    a, b, m = zip(*(_bounds_at(plant.with_payload(xi), controller, xs, s) for xi, s in zip(payloads, sign_sets)))
+    spec = _fast_spec(plant)
+    a, b, m = zip(*(_bounds_at(plant.with_payload(xi), controller, xs, s, spec) for xi, s in zip(payloads, sign_sets)))
     a, b, m = jnp.stack(a), jnp.stack(b), jnp.stack(m)
     return UncertaintyBounds(
         payloads=payloads, alpha_per_payload=a, beta_per_payload=b, mu_per_payload=m,
@@ -148,13 +168,8 @@ def hitting_report(plant, controller: PISMC, reference, result: SimResult) -> Hi
     # sigma' does not depend on the switching function: without it, one compiled program
     # serves the boundary-layer and the unit-vector controllers alike
     controller = eqx.tree_at(lambda c: c.switching, controller, None)
-    spec = None  # X' from the fast kernel where it applies (it compiles in a sixth of the time)
-    if isinstance(plant, Plant):
-        try:
-            spec = ArmSpec.from_arm(plant.arm, plant.gravity)
-        except UnsupportedArm:
-            pass
-    return _hitting(plant, controller, reference, result, width, spec)
+    # X' from the fast kernel where it applies (it compiles in a sixth of the time)
+    return _hitting(plant, controller, reference, result, width, _fast_spec(plant))
 
 
 @eqx.filter_jit

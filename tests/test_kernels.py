@@ -135,16 +135,15 @@ def test_kernel_plant_rhs_equals_reference(name, rng):
     @jax.jit
     def fast(plant, x, u):  # the plant traced, its geometry (spec) static
         kern = PlantKernel.build(plant, spec)
-        return jnp.stack(kern.rhs(tuple(x), tuple(u))), jnp.stack(kern.terms(tuple(x))[3])
+        f_r, b_r = kern.drift_and_input_matrix(tuple(x), tuple(u))
+        return jnp.stack(kern.rhs(tuple(x), tuple(u))), jnp.stack(kern.terms(tuple(x))[3]), jnp.stack(f_r), jnp.array(b_r)
 
-    reference = jax.jit(lambda p, x, u: (p.rhs(x, u), p.load_pressure(x)))
+    reference = jax.jit(lambda p, x, u: (p.rhs(x, u), p.load_pressure(x)) + p.drift_and_input_matrix(x, u))
     for _ in range(4):
         x = jnp.asarray(rng.normal(size=3 * n)) * jnp.tile(jnp.array([3.0, 2.0, 50.0]), n)
-        u = jnp.asarray(rng.uniform(-4, 4, n))
-        xdot, p_l = fast(plant, x, u)
-        ref, p_ref = reference(plant, x, u)
-        np.testing.assert_allclose(xdot, ref, rtol=1e-12, atol=1e-12 * float(jnp.abs(ref).max()))
-        np.testing.assert_allclose(p_l, p_ref, rtol=1e-12, atol=1e-12 * float(jnp.abs(p_ref).max()))
+        u = jnp.asarray(rng.uniform(-4, 4, n)).at[0].set(0.0)  # a closed-valve sign too
+        for a, b in zip(fast(plant, x, u), reference(plant, x, u)):  # Xdot, P_L, f_r, B_r
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * float(jnp.abs(b).max()))
 
 
 def test_fast_rollout_equals_reference_rollout(plant10):

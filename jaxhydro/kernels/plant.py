@@ -112,33 +112,53 @@ class PlantKernel:
             torque, h, m = karm.torque_terms(self.spec, self.arm, q, qd, qdd)
         return torque, h, m, self.load_pressure(thm, thm_d, thm_dd, torque)
 
-    def xdot(self, x, u, terms):
-        """Xdot of (16) at state x under the applied input u (within the valve limit)."""
-        thm, thm_d, thm_dd = self.split(x)
-        torque, h, m, p_load = terms
-        rows = []
-        for i, c in enumerate(self.joints):
-            a, ad, add = thm[i], thm_d[i], thm_dd[i]
-            drop = c.ps - p_load[i] * jax.lax.sign(u[i])
+    def _valve(self, p_load, u):
+        """Jm b per joint at P_L and sgn(U) (docs/model.md 2), 0 where the drop closes the valve."""
+        out = []
+        for c, p, v in zip(self.joints, p_load, u):
+            drop = c.ps - p * jax.lax.sign(v)
             open_ = drop > 0
-            root = where(open_, jnp.sqrt(where(open_, drop, jnp.ones_like(drop))), jnp.zeros_like(drop))
-            rows.append(
-                c.ja[0] * a + c.ja[1] * ad + c.ja[2] * add + c.jf * torque[i]
-                + a * a * (c.jnu3 * a + c.jnu2 * ad) - c.ng * h[i] + c.valve * root * u[i]
-            )  # fmt: skip
-        n = self.n_joints
-        j_tot = tuple(
-            tuple(
-                s.add(s.mul(self.joints[i].ng * self.joints[j].ng, m[i][j]), self.joints[i].jm if i == j else 0.0)
-                for j in range(n)
-            )
+            out.append(c.valve * where(open_, jnp.sqrt(where(open_, drop, jnp.ones_like(drop))), jnp.zeros_like(drop)))
+        return out
+
+    def _drift_rows(self, x, terms):
+        """diag(Jm)(A_r X + f T + nu) - Ng h: the right-hand side of J_tot j (j the motor jerk)
+        without the input."""
+        thm, thm_d, thm_dd = self.split(x)
+        torque, h, _, _ = terms
+        return [
+            c.ja[0] * a + c.ja[1] * ad + c.ja[2] * add + c.jf * t + a * a * (c.jnu3 * a + c.jnu2 * ad) - c.ng * hi
+            for c, a, ad, add, t, hi in zip(self.joints, thm, thm_d, thm_dd, torque, h)
+        ]
+
+    def _j_tot(self, m):
+        """J_tot = Ng M Ng + diag(Jm) (tuples)."""
+        c, n = self.joints, self.n_joints
+        return tuple(
+            tuple(s.add(s.mul(c[i].ng * c[j].ng, m[i][j]), c[i].jm if i == j else 0.0) for j in range(n))
             for i in range(n)
         )
-        jerk = s.spd_solve(j_tot, rows)
+
+    def xdot(self, x, u, terms):
+        """Xdot of (16) at state x under the applied input u (within the valve limit)."""
+        _, thm_d, thm_dd = self.split(x)
+        rows = [r + g * v for r, g, v in zip(self._drift_rows(x, terms), self._valve(terms[3], u), u)]
+        jerk = s.spd_solve(self._j_tot(terms[2]), rows)
         out = []
-        for i in range(n):
+        for i in range(self.n_joints):
             out += [thm_d[i], thm_dd[i], jerk[i]]
         return tuple(out)
+
+    def drift_and_input_matrix(self, x, u):
+        """(f_r, B_r) with motor jerk = f_r(X) + B_r(X, sgn U) U (docs/model.md 3), as
+        tuples: `jaxhydro.Plant.drift_and_input_matrix` on the kernel."""
+        terms = self.terms(x)
+        j_tot, n = self._j_tot(terms[2]), self.n_joints
+        drift = s.spd_solve(j_tot, self._drift_rows(x, terms))
+        zero, one = jnp.zeros_like(x[0]), jnp.ones_like(x[0])
+        inverse = [s.spd_solve(j_tot, [one if k == j else zero for k in range(n)]) for j in range(n)]  # columns
+        gains = self._valve(terms[3], u)
+        return tuple(drift), tuple(tuple(inverse[j][i] * gains[j] for j in range(n)) for i in range(n))
 
     def rhs(self, x, u):
         """Xdot of (16) under the applied input u (already within the valve limit)."""
