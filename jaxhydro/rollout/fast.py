@@ -58,17 +58,18 @@ def rk4_period(kern: PlantKernel, x, u, h, first_terms):
 def _segment_length(count: int) -> int:
     """The divisor of count nearest sqrt(count) (0 if none lies within a factor 2 of it)."""
     root = math.sqrt(count)
-    divisors = [d for d in range(1, count + 1) if count % d == 0 and root / 2 <= d <= 2 * root]
+    divisors = [d for d in range(math.ceil(root / 2), math.floor(2 * root) + 1) if count % d == 0]
     return min(divisors, key=lambda d: abs(d - root), default=0)
 
 
 def _run(step, carry, k_start, count: int, checkpoint: bool):
     """`count` steps from index k_start, outputs dropped. With `checkpoint`: about
     sqrt(count) rematerialised segments of about sqrt(count) steps, so reverse mode
-    stores O(sqrt(count)) states (besides one per saved block, like the records). The segments tile the count exactly where a divisor
-    allows (1000 = 40 x 25, 3000 = 60 x 50); otherwise the last segment runs past the
-    end with its extra steps masked out. Either way the step is traced once: a
-    separate remainder loop would trace it twice and double the compile time."""
+    stores O(sqrt(count)) states (besides one per saved block, like the records). The
+    segments tile the count exactly where a divisor allows (1000 = 40 x 25, 3000 =
+    60 x 50); otherwise the last segment runs past the end with its extra steps masked
+    out. Either way the step is traced once: a separate remainder loop would trace it
+    twice and double the compile time."""
     run = lambda c, ks: jax.lax.scan(step, c, ks)[0]
     if not checkpoint:
         return run(carry, k_start + jnp.arange(count))
