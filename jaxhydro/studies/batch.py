@@ -78,7 +78,10 @@ class SampleRollout(eqx.Module):
         return parameters.apply(self.plant, values)
 
     def __call__(self, values: dict):
-        p = self.plant_for(values)
+        return self.simulate(self.plant_for(values))
+
+    def simulate(self, p):
+        """The closed loop on plant p (one sample's, from `plant_for`)."""
         if self.spec is None:
             return simulate_reference(p, self.controller, self.reference, self.x0, self.max_error, self.cfg)
         return simulate_fast(p, self.controller, self.reference, self.x0, self.max_error, self.cfg, self.spec)

@@ -182,8 +182,8 @@ class Objective(eqx.Module):
 
         def one(d):
             values = self.uncertainty_values(d)
-            plant = ro.plant_for(values)
-            cost, terms, ok, chattering = self.cost.per_sample(ro(values), plant, self.t_final)
+            plant = ro.plant_for(values)  # built once: the rollout and the margin share it
+            cost, terms, ok, chattering = self.cost.per_sample(ro.simulate(plant), plant, self.t_final)
             margin = jnp.zeros((), cost.dtype)
             if isinstance(ctrl, PISMC):  # on this sample's plant: a stiffer one has less margin
                 margin = design_lib.sampled_loop_margin(plant, ctrl, self.reference, self.margin_ts)
