@@ -4,7 +4,10 @@
   unless the caller chose otherwise.
 * One host device per CPU core (unless XLA_FLAGS is set), as the CLI and the notebooks
   start XLA, so tests run the sharded programs users run and compile the same programs
-  the notebooks do.
+  the notebooks do; and XLA's faster-compiling CPU emitters (`jaxhydro._xla`, jaxlib
+  0.10): the suite is compile-bound, and its wall time falls by a quarter (4:48 -> 3:35
+  on 2 cores). The programs are the same; their machine code differs, results only by
+  rounding. Set XLA_FLAGS (e.g. to just the device count) to test XLA's default emitters.
 * One persistent XLA compilation cache for the whole run: a fresh temporary folder made
   by the pytest process and inherited (an environment variable) by the xdist workers
   and the notebooks' kernels, so a program compiled by one of them (the same rollout
@@ -18,9 +21,12 @@ import shutil
 import tempfile
 
 os.environ.setdefault("JAXHYDRO_QUICK", "1")
-os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     _cache = tempfile.mkdtemp(prefix="jaxhydro-tests-xla-")
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
+
+from jaxhydro._xla import set_default_flags  # noqa: E402 (after the cache settings: JAX reads them on import)
+
+set_default_flags(fast_compile=True)

@@ -15,7 +15,6 @@ benchmarks/results/summary.png drawn at the end.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 
 NAMES = ("throughput", "breakdown", "baselines", "roofline", "gradient", "montecarlo")
@@ -67,9 +66,11 @@ def parse(argv):
 
 
 def host_devices():
-    """One XLA host device per core unless the user set XLA_FLAGS (before JAX starts)."""
-    if "XLA_FLAGS" not in os.environ:
-        os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
+    """One XLA host device per core unless the user set XLA_FLAGS (before JAX starts);
+    XLA's default emitters, as the studies use them."""
+    from jaxhydro._xla import set_default_flags
+
+    set_default_flags()
 
 
 def main(argv=None) -> int:

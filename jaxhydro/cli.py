@@ -132,7 +132,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--version", action="version", version=f"jaxhydro {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
-    r = sub.add_parser("reproduce", help="run the paper's experiment on the default arm; write figures and metrics")
+    r = sub.add_parser(
+        "reproduce", help="run the paper's experiment on the default arm; write figures and metrics",
+        description="Run the paper's experiment on the default arm (PISMC and IJC, 0 and 10 kg, the gamma bounds, "
+        "chattering) and write figures, metrics.json and report.json. Compile-bound: unless XLA_FLAGS is set it "
+        "starts XLA with its faster-compiling CPU emitters (--xla_cpu_use_fusion_emitters=false, jaxlib 0.10).",
+    )
     r.add_argument("--out", default="reproduce_out", help="output folder (default: %(default)s)")
     r.add_argument("--strict", action="store_true", help="exit 1 if any of the study's bars fails")
     r.add_argument("--gains", action="append", metavar="gains.json",
@@ -224,11 +229,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def host_devices() -> None:
-    """One XLA host device per CPU core (so batches shard over all cores), unless the
+def host_devices(fast_compile: bool = False) -> None:
+    """One XLA host device per CPU core (so batches shard over all cores), and with
+    `fast_compile` XLA's faster-compiling CPU emitters (`jaxhydro._xla`), unless the
     user set XLA_FLAGS. Must run before JAX starts its CPU backend."""
-    if "XLA_FLAGS" not in os.environ:
-        os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
+    from ._xla import set_default_flags
+
+    set_default_flags(fast_compile=fast_compile)
 
 
 def compilation_cache() -> None:
@@ -247,9 +254,9 @@ def compilation_cache() -> None:
 
 
 def main(argv=None) -> int:
-    host_devices()
-    compilation_cache()
     argv = sys.argv[1:] if argv is None else list(argv)
+    host_devices(fast_compile=argv[:1] == ["reproduce"])  # compile-bound: a few runs, ~40 programs
+    compilation_cache()
     if argv[:1] == ["bench"]:
         return _bench_argv(argv[1:])
     parser = build_parser()

@@ -195,7 +195,7 @@ def _hitting(plant, controller: PISMC, reference, result: SimResult, width, spec
 
 
 @eqx.filter_jit
-def sampled_loop_margin(plant: Plant, controller: PISMC, reference, ts, dt: float = 1e-3):
+def sampled_loop_margin(plant: Plant, controller: PISMC, reference, ts, dt: float = 1e-3, spec=None):
     """The sampled loop's margin on the reference, docs/model.md 8 (an upper bound):
 
         m = Ts rho / delta * ||B_r B_bar_r^-1||_2,    rho = gamma2 ||Xd|| + gamma3 ||Omega||
@@ -203,8 +203,11 @@ def sampled_loop_margin(plant: Plant, controller: PISMC, reference, ts, dt: floa
     at the reference states Xd(t) for t in `ts` (on the sliding surface: Z = 0,
     sigma = 0, so ||sigma|| + delta = delta), over both signs of U, P_L from the
     reference state; the spectral norm bounds lambda_max. Returns the largest m
-    (traceable, differentiable). The true margin (||sigma|| > 0) is smaller.
+    (traceable, differentiable). The true margin (||sigma|| > 0) is smaller. spec: the
+    arm's `ArmSpec`, for a plant whose geometry is traced (a study's sample); by default
+    the fast kernel is used where the plant's geometry allows it.
     """
+    spec = spec if spec is not None else _fast_spec(plant)
     width = controller.switching.width
     n = plant.n_joints
 
@@ -213,7 +216,7 @@ def sampled_loop_margin(plant: Plant, controller: PISMC, reference, ts, dt: floa
         rho = controller.gammas[1] * safe_norm(xd) + controller.gammas[2] * safe_norm(controller.omega(xd, jd))
         lam = []
         for s in (1.0, -1.0):
-            _, b_r = plant.drift_and_input_matrix(xd, jnp.full(n, s, xd.dtype))
+            _, b_r = _drift_and_input_matrix(plant, spec, xd, jnp.full(n, s, xd.dtype))
             g = b_r @ controller.b_bar_inv  # |lambda_max| <= ||g||_2, differentiable through eigvalsh
             lam.append(jnp.sqrt(jnp.linalg.eigvalsh(g.T @ g)[-1]))
         return dt * rho / width * jnp.maximum(*lam)

@@ -3,6 +3,7 @@ processes, and the gradient studies (short horizons: the physics bars are benchm
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -93,8 +94,11 @@ CLI = [sys.executable, "-m", "jaxhydro.cli", "montecarlo", "--samples", str(N), 
 
 
 def _env(devices):
-    # no persistent XLA cache: each run compiles, as on a fresh machine
-    return {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={devices}", "JAXHYDRO_XLA_CACHE": "0"}
+    # this run's XLA flags with `devices` host devices; no persistent XLA cache: each run
+    # compiles, as on a fresh machine
+    flags = re.sub(r"--xla_force_host_platform_device_count=\d+", "", os.environ.get("XLA_FLAGS", ""))
+    flags = f"{flags} --xla_force_host_platform_device_count={devices}".strip()
+    return {**os.environ, "XLA_FLAGS": flags, "JAXHYDRO_XLA_CACHE": "0"}
 
 
 def _chunks(out):

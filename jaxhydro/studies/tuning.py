@@ -186,7 +186,7 @@ class Objective(eqx.Module):
             cost, terms, ok, chattering = self.cost.per_sample(ro.simulate(plant), plant, self.t_final)
             margin = jnp.zeros((), cost.dtype)
             if isinstance(ctrl, PISMC):  # on this sample's plant: a stiffer one has less margin
-                margin = design_lib.sampled_loop_margin(plant, ctrl, self.reference, self.margin_ts)
+                margin = design_lib.sampled_loop_margin(plant, ctrl, self.reference, self.margin_ts, spec=ro.spec)
                 terms["margin"] = self.cost.margin * jax.nn.relu(margin - self.cost.margin_cap) ** 2
                 cost = cost + terms["margin"]
             return cost, terms, ok, chattering, margin
