@@ -75,6 +75,66 @@ def _symbols(sp, spec: karm.ArmSpec):
     )  # fmt: skip
 
 
+class _Angles:
+    """sin and cos of integer combinations of the joint angles q, in terms of sin q_i and
+    cos q_i: `of(f)` gives f (a sympy sin or cos) as a symbol; `basic` lists the
+    (symbol, sin/cos q_i) to evaluate, `derived` the (symbol, expression) that follow
+    in order (angle addition; double angles). A sin or cos of any other argument is
+    evaluated as it is."""
+
+    def __init__(self, sp, q):
+        self.sp, self.q = sp, tuple(q)
+        self.basic, self.derived, self._memo = [], [], {}
+
+    def _coefficients(self, arg):
+        sp = self.sp
+        try:
+            poly = sp.Poly(arg, *self.q)
+        except sp.PolynomialError:
+            return None
+        coeffs = [poly.coeff_monomial(v) for v in self.q]
+        if poly.total_degree() != 1 or poly.coeff_monomial(1) != 0 or not all(c.is_integer for c in coeffs):
+            return None
+        return tuple(int(c) for c in coeffs)
+
+    def _new(self, kind, expr, basic):
+        v = self.sp.Symbol(f"{kind}{len(self.basic) + len(self.derived)}")
+        (self.basic if basic else self.derived).append((v, expr))
+        return v
+
+    def _pair(self, k):
+        """(sin, cos) of sum_i k_i q_i as symbols (or 0 and 1)."""
+        sp = self.sp
+        if not any(k):
+            return sp.Integer(0), sp.Integer(1)
+        if k in self._memo:
+            return self._memo[k]
+        first = next(c for c in k if c)
+        if first < 0:  # sin(-a) = -sin a, cos(-a) = cos a
+            s_, c_ = self._pair(tuple(-c for c in k))
+            return -s_, c_
+        if sum(map(abs, k)) == 1:
+            a = self.q[k.index(1)]
+            out = self._new("s", sp.sin(a), True), self._new("c", sp.cos(a), True)
+        elif all(c % 2 == 0 for c in k):  # double angle
+            s_, c_ = self._pair(tuple(c // 2 for c in k))
+            out = self._new("s", 2 * s_ * c_, False), self._new("c", c_**2 - s_**2, False)
+        else:  # peel one q_j off: a + b
+            j = next(i for i, c in enumerate(k) if c)
+            unit = tuple(1 if i == j else 0 for i in range(len(k)))
+            (sa, ca), (sb, cb) = self._pair(unit), self._pair(tuple(c - u for c, u in zip(k, unit)))
+            out = self._new("s", sa * cb + ca * sb, False), self._new("c", ca * cb - sa * sb, False)
+        self._memo[k] = out
+        return out
+
+    def of(self, f):
+        k = self._coefficients(f.args[0])
+        if k is None:
+            return self._new("f", f, True)
+        s_, c_ = self._pair(k)
+        return s_ if isinstance(f, self.sp.sin) else c_
+
+
 _FIELDS = {"o": "origin", "c": "com", "I": "inertia", "m": "mass", "t": "tool", "g": "gravity"}
 
 
@@ -105,11 +165,14 @@ def source(spec: karm.ArmSpec) -> str:
     mass = [[sp.diff(simple[i], qdd[j]) for j in range(i + 1)] for i in range(n)]
     rate = [sum(sp.diff(simple[i], q[k]) * qd[k] + sp.diff(simple[i], qd[k]) * qdd[k] for k in range(n)) for i in range(n)]
     outputs = simple + rate + [m for row in mass for m in row]
-    # every sine and cosine (of a joint angle or a sum of them) is computed once, up front
+    # the sines and cosines (of joint angles, their multiples and sums): only those of single
+    # joint angles are evaluated (once, up front), the others follow by angle addition
     trig = sorted({f for e in outputs for f in e.atoms(sp.sin, sp.cos)}, key=sp.default_sort_key)
-    trig_symbols = sp.symbols(f"w0:{len(trig)}")
-    outputs = [e.xreplace(dict(zip(trig, trig_symbols))) for e in outputs]
+    angles = _Angles(sp, q)
+    trig_exprs = [angles.of(f) for f in trig]
+    outputs = [e.xreplace(dict(zip(trig, trig_exprs))) for e in outputs]
     temps, reduced = sp.cse(outputs, symbols=sp.numbered_symbols("z"))
+    trig_symbols = [v for v, _ in angles.basic] + [v for v, _ in angles.derived]
     used = sorted({str(v) for e in outputs for v in e.free_symbols} - {str(v) for v in (*q, *qd, *qdd, *trig_symbols)})
     pr = JaxPrinter()
     lines = [
@@ -126,8 +189,10 @@ def source(spec: karm.ArmSpec) -> str:
         f"    ({', '.join(map(str, qdd))},) = qdd",
     ]
     lines += [f"    {name} = {_accessor(name)}" for name in used]
-    if trig:
-        lines.append(f"    ({', '.join(map(str, trig_symbols))},) = materialize(({', '.join(pr.doprint(f) for f in trig)},))")
+    if angles.basic:
+        names = ", ".join(str(v) for v, _ in angles.basic)
+        lines.append(f"    ({names},) = materialize(({', '.join(pr.doprint(f) for _, f in angles.basic)},))")
+    lines += [f"    {v} = {pr.doprint(e)}" for v, e in angles.derived]
     lines += [f"    {z} = {pr.doprint(e)}" for z, e in temps]
     out = [pr.doprint(e) for e in reduced]
     t, h, m = out[:n], out[n : 2 * n], out[2 * n :]
