@@ -26,6 +26,18 @@ def continuous10(plant10, pismc):
     return jh.simulate(plant10, pismc, REF, T_SHORT, 1e-3, mode="continuous")
 
 
+def test_continuous_loop_on_the_kernel_equals_the_reference_plant(plant10, pismc, continuous10):
+    """The continuous loop evaluates the plant on the fast kernel where it applies; on
+    the array implementation (kernel="reference") the adaptive solve (rtol = atol = 1e-9)
+    agrees to its tolerance: the right-hand sides differ by rounding (1e-12), enough to
+    flip a step-size decision, after which each solve has its own error."""
+    ref = jh.simulate(plant10, pismc, REF, T_SHORT, 1e-3, mode="continuous", kernel="reference")
+    for field in ("x", "u", "load_pressure"):
+        a, b = getattr(continuous10, field), getattr(ref, field)
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-6 * float(jnp.abs(b).max()), err_msg=field)
+    assert float(jnp.max(jnp.abs(continuous10.u))) > 1.0  # the loop is really driven
+
+
 @pytest.mark.parametrize("leakage_damping", [False, True])
 def test_nominal_linear_plant_is_tracked_exactly(plant0, leakage_damping):
     """On Xdot = A_bar X + B_bar U, Omega is an exact feedforward: Z stays ~0

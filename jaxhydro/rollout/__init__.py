@@ -8,7 +8,9 @@ Two modes:
   `lax.scan`.
 * ``"continuous"``: the control law evaluated continuously and the controller's
   integral state integrated with the plant by an adaptive diffrax solver
-  (Tsit5); meant for smooth switching functions, to check the sampled loop.
+  (Tsit5); meant for smooth switching functions, to check the sampled loop. The
+  plant's right-hand side is the fast kernel's where it applies (the same values as
+  `Plant.rhs`, a fraction of the compile time).
 
 Two implementations of the sampled loop give the same trajectories (the tests
 hold them together to 1e-11, the plant's dynamics to 1e-12):
@@ -121,11 +123,9 @@ def _fast_spec(plant, mode, solver, kernel):
     if kernel == "reference":
         return None
     why = None
-    if mode != "sampled":
-        why = f"mode={mode!r} (the fast kernel runs the sampled loop)"
-    elif not isinstance(plant, Plant):
+    if not isinstance(plant, Plant):
         why = f"the plant is a {type(plant).__name__}, not a hydraulic jaxhydro.Plant"
-    elif solver is not None and not isinstance(solver, RK4):
+    elif mode == "sampled" and solver is not None and not isinstance(solver, RK4):
         why = f"solver={type(solver).__name__} (the fast kernel integrates with RK4)"
     else:
         try:
@@ -176,9 +176,16 @@ def simulate(
         solver=solver, rtol=rtol, atol=atol, max_error=max_error, checkpoint=checkpoint,
         max_solver_steps=max_solver_steps, kernel=kernel,
     )  # fmt: skip
-    if spec is not None:
+    return run_prepared(plant, controller, reference, x0, max_error, cfg, spec)
+
+
+def run_prepared(plant, controller, reference, x0, max_error, cfg, spec):
+    """The rollout of settings checked by `_prepare`: the fast loop where the kernel applies
+    (spec) in sampled mode; else the reference loop, or the continuous loop (on the kernel's
+    right-hand side where spec is given)."""
+    if spec is not None and cfg.mode == "sampled":
         return simulate_fast(plant, controller, reference, x0, max_error, cfg, spec)
-    return simulate_reference(plant, controller, reference, x0, max_error, cfg)
+    return simulate_reference(plant, controller, reference, x0, max_error, cfg, spec)
 
 
 def _prepare(plant, controller, reference, t_final, dt, *, substeps=1, mode="sampled", x0=None, save_every=1,
@@ -256,8 +263,4 @@ def simulate_batch(plants: Plant, controller, reference, t_final: float = 3.0, d
 
 @eqx.filter_jit
 def _batched_rollout(plants, controller, reference, x0, max_error, cfg, spec):
-    if spec is None:
-        run = lambda p: simulate_reference(p, controller, reference, x0, max_error, cfg)
-    else:
-        run = lambda p: simulate_fast(p, controller, reference, x0, max_error, cfg, spec)
-    return jax.vmap(run)(plants)
+    return jax.vmap(lambda p: run_prepared(p, controller, reference, x0, max_error, cfg, spec))(plants)

@@ -59,9 +59,11 @@ def _integrate_period(plant, solver, x, u, t0, dt, substeps):
 
 
 @eqx.filter_jit
-def simulate_reference(plant, controller, reference, x0, max_error, cfg) -> SimResult:
+def simulate_reference(plant, controller, reference, x0, max_error, cfg, spec=None) -> SimResult:
+    """The rollout on arrays (`plant.rhs`, diffrax). In continuous mode with `spec` (the
+    arm's `ArmSpec`), the plant's right-hand side is the fast kernel's (the same values)."""
     if cfg.mode == "continuous":
-        return _simulate_continuous(plant, controller, reference, x0, max_error, cfg)
+        return _simulate_continuous(plant, controller, reference, x0, max_error, cfg, spec)
     dtype = x0.dtype
     dt = jnp.asarray(cfg.dt, dtype)
 
@@ -107,9 +109,20 @@ def simulate_reference(plant, controller, reference, x0, max_error, cfg) -> SimR
     )  # fmt: skip
 
 
-def _simulate_continuous(plant, controller, reference, x0, max_error, cfg) -> SimResult:
+def _plant_rhs(plant, spec):
+    """x, u (commanded) -> Xdot: `plant.rhs`, or the fast kernel's where spec is given."""
+    if spec is None:
+        return plant.rhs
+    from ..kernels.plant import PlantKernel
+
+    kern = PlantKernel.build(plant, spec)
+    return lambda x, u: jnp.stack(kern.rhs(tuple(x), tuple(saturate(u, plant.u_max))))
+
+
+def _simulate_continuous(plant, controller, reference, x0, max_error, cfg, spec=None) -> SimResult:
     dtype = x0.dtype
     n = plant.n_joints
+    plant_rhs = _plant_rhs(plant, spec)
 
     def control(t, x, xi):
         xd, jd = controller.desired(t, reference)
@@ -119,7 +132,7 @@ def _simulate_continuous(plant, controller, reference, x0, max_error, cfg) -> Si
         x, xi = y
         xd, jd = controller.desired(t, reference)
         u, _ = controller.law(x, xd, jd, xi)
-        return plant.rhs(x, u), controller.integrand(x, xd)
+        return plant_rhs(x, u), controller.integrand(x, xd)
 
     xd0, _ = controller.desired(jnp.zeros((), dtype), reference)
     y0 = (x0, jnp.zeros_like(controller.integrand(x0, xd0)))

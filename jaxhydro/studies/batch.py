@@ -16,9 +16,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ..kernels.arm import ArmSpec, UnsupportedArm
-from ..rollout import _prepare
-from ..rollout.fast import simulate_fast
-from ..rollout.reference import simulate_reference
+from ..rollout import _prepare, run_prepared
 from . import parameters
 
 PER_JOINT_METRICS = ("rms_error", "max_error", "rms_u", "u_total_variation", "peak_load_pressure", "time_at_limit")
@@ -82,9 +80,7 @@ class SampleRollout(eqx.Module):
 
     def simulate(self, p):
         """The closed loop on plant p (one sample's, from `plant_for`)."""
-        if self.spec is None:
-            return simulate_reference(p, self.controller, self.reference, self.x0, self.max_error, self.cfg)
-        return simulate_fast(p, self.controller, self.reference, self.x0, self.max_error, self.cfg, self.spec)
+        return run_prepared(p, self.controller, self.reference, self.x0, self.max_error, self.cfg, self.spec)
 
     def metrics(self, values: dict) -> dict:
         return metrics(self(values))
