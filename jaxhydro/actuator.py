@@ -20,10 +20,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from . import _checks
-
-
-def _as_float(x):
-    return jnp.asarray(x, dtype=float)
+from .utils import as_float
 
 
 # name: (unit, lower bound, lower bound open?, upper bound)
@@ -62,20 +59,20 @@ class Actuators(eqx.Module):
     Ps: Pa, supply pressure (return 0).       Kv: m/V, spool displacement per volt.
     """
 
-    beta_e: Float[Array, " n"] = eqx.field(converter=_as_float)
-    Vt: Float[Array, " n"] = eqx.field(converter=_as_float)
-    Dm: Float[Array, " n"] = eqx.field(converter=_as_float)
-    Jm: Float[Array, " n"] = eqx.field(converter=_as_float)
-    Bm: Float[Array, " n"] = eqx.field(converter=_as_float)
-    Kt: Float[Array, " n"] = eqx.field(converter=_as_float)
-    G: Float[Array, " n"] = eqx.field(converter=_as_float)
-    Gn: Float[Array, " n"] = eqx.field(converter=_as_float)
-    n_g: Float[Array, " n"] = eqx.field(converter=_as_float)
-    Cd: Float[Array, " n"] = eqx.field(converter=_as_float)
-    w: Float[Array, " n"] = eqx.field(converter=_as_float)
-    rho: Float[Array, " n"] = eqx.field(converter=_as_float)
-    Ps: Float[Array, " n"] = eqx.field(converter=_as_float)
-    Kv: Float[Array, " n"] = eqx.field(converter=_as_float)
+    beta_e: Float[Array, " n"] = eqx.field(converter=as_float)
+    Vt: Float[Array, " n"] = eqx.field(converter=as_float)
+    Dm: Float[Array, " n"] = eqx.field(converter=as_float)
+    Jm: Float[Array, " n"] = eqx.field(converter=as_float)
+    Bm: Float[Array, " n"] = eqx.field(converter=as_float)
+    Kt: Float[Array, " n"] = eqx.field(converter=as_float)
+    G: Float[Array, " n"] = eqx.field(converter=as_float)
+    Gn: Float[Array, " n"] = eqx.field(converter=as_float)
+    n_g: Float[Array, " n"] = eqx.field(converter=as_float)
+    Cd: Float[Array, " n"] = eqx.field(converter=as_float)
+    w: Float[Array, " n"] = eqx.field(converter=as_float)
+    rho: Float[Array, " n"] = eqx.field(converter=as_float)
+    Ps: Float[Array, " n"] = eqx.field(converter=as_float)
+    Kv: Float[Array, " n"] = eqx.field(converter=as_float)
 
     def __check_init__(self):
         shape = self.Jm.shape

@@ -23,15 +23,13 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from . import _checks
+from .utils import as_float, is_host_value
 
 GRAVITY = 9.81  # m/s^2, docs/model.md section 1
-
-
-def _as_float(x):
-    return jnp.asarray(x, dtype=float)
 
 
 class Arm(eqx.Module):
@@ -48,14 +46,14 @@ class Arm(eqx.Module):
         payload:        () kg, point mass xi at the tool point (docs/model.md 1).
     """
 
-    joint_origin: Float[Array, "n 3"] = eqx.field(converter=_as_float)
-    joint_rotation: Float[Array, "n 3 3"] = eqx.field(converter=_as_float)
-    joint_axis: Float[Array, "n 3"] = eqx.field(converter=_as_float)
-    link_mass: Float[Array, " n"] = eqx.field(converter=_as_float)
-    link_com: Float[Array, "n 3"] = eqx.field(converter=_as_float)
-    link_inertia: Float[Array, "n 3 3"] = eqx.field(converter=_as_float)
-    tool: Float[Array, " 3"] = eqx.field(converter=_as_float)
-    payload: Float[Array, ""] = eqx.field(converter=_as_float)
+    joint_origin: Float[Array, "n 3"] = eqx.field(converter=as_float)
+    joint_rotation: Float[Array, "n 3 3"] = eqx.field(converter=as_float)
+    joint_axis: Float[Array, "n 3"] = eqx.field(converter=as_float)
+    link_mass: Float[Array, " n"] = eqx.field(converter=as_float)
+    link_com: Float[Array, "n 3"] = eqx.field(converter=as_float)
+    link_inertia: Float[Array, "n 3 3"] = eqx.field(converter=as_float)
+    tool: Float[Array, " 3"] = eqx.field(converter=as_float)
+    payload: Float[Array, ""] = eqx.field(converter=as_float)
 
     def __check_init__(self):
         n = self.n_joints
@@ -268,27 +266,30 @@ def anthropomorphic_arm(
     for name, v in dict(m2=m2, m3=m3).items():
         _checks.check_nonnegative(name, v, "kg")
     _checks.check_nonnegative("Izz1", Izz1, "kg m^2")
-    f = _as_float
-    zero = jnp.zeros(())
+    # NumPy where every dimension is a host value: the arm then stays concrete inside
+    # jax.jit (its structural zeros fold in the fast kernel); jnp where one is traced
+    xp = np if all(is_host_value(v) for v in (d1, Izz1, m2, l2, lc2, m3, l3, lc3)) else jnp
+    f = as_float
+    zero = xp.zeros(())
     i2, i3 = f(m2) * f(l2) ** 2 / 12, f(m3) * f(l3) ** 2 / 12
-    up = jnp.array([0.0, -1.0, 0.0])  # rotation about -y raises +x towards +z
+    up = np.array([0.0, -1.0, 0.0])  # rotation about -y raises +x towards +z
     return Arm(
-        joint_origin=jnp.stack(
-            [jnp.zeros(3), jnp.stack([zero, zero, f(d1)]), jnp.stack([f(l2), zero, zero])]
+        joint_origin=xp.stack(
+            [xp.zeros(3), xp.stack([zero, zero, f(d1)]), xp.stack([f(l2), zero, zero])]
         ),
-        joint_rotation=jnp.broadcast_to(jnp.eye(3), (3, 3, 3)),
-        joint_axis=jnp.stack([jnp.array([0.0, 0.0, 1.0]), up, up]),
-        link_mass=jnp.stack([zero, f(m2), f(m3)]),
-        link_com=jnp.stack(
-            [jnp.zeros(3), jnp.stack([f(lc2), zero, zero]), jnp.stack([f(lc3), zero, zero])]
+        joint_rotation=np.broadcast_to(np.eye(3), (3, 3, 3)),
+        joint_axis=np.stack([np.array([0.0, 0.0, 1.0]), up, up]),
+        link_mass=xp.stack([zero, f(m2), f(m3)]),
+        link_com=xp.stack(
+            [xp.zeros(3), xp.stack([f(lc2), zero, zero]), xp.stack([f(lc3), zero, zero])]
         ),
-        link_inertia=jnp.stack(
+        link_inertia=xp.stack(
             [
-                jnp.diag(jnp.stack([zero, zero, f(Izz1)])),
-                jnp.diag(jnp.stack([zero, i2, i2])),
-                jnp.diag(jnp.stack([zero, i3, i3])),
+                xp.diag(xp.stack([zero, zero, f(Izz1)])),
+                xp.diag(xp.stack([zero, i2, i2])),
+                xp.diag(xp.stack([zero, i3, i3])),
             ]
         ),
-        tool=jnp.stack([f(l3), zero, zero]),
+        tool=xp.stack([f(l3), zero, zero]),
         payload=payload,
     )

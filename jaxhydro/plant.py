@@ -21,15 +21,13 @@ import abc
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from . import _checks, arm as arm_lib
 from .actuator import ACTUATOR_SYMBOLS, Actuators
 from .arm import GRAVITY, Arm, anthropomorphic_arm
-
-
-def _as_float(x):
-    return jnp.asarray(x, dtype=float)
+from .utils import as_float, is_host_value
 
 
 def spd_solve(a: Float[Array, "n n"], b: Float[Array, "n ..."]) -> Float[Array, "n ..."]:
@@ -104,8 +102,8 @@ class Plant(AbstractPlant):
 
     arm: Arm
     actuators: Actuators
-    gravity: Float[Array, " 3"] = eqx.field(converter=_as_float)
-    u_max: Float[Array, ""] = eqx.field(converter=_as_float)
+    gravity: Float[Array, " 3"] = eqx.field(converter=as_float)
+    u_max: Float[Array, ""] = eqx.field(converter=as_float)
 
     def __check_init__(self):
         n = self.arm.n_joints
@@ -220,10 +218,10 @@ class LinearPlant(AbstractPlant):
     It has no hydraulics: its load pressure is 0 and its supply unbounded.
     """
 
-    A: Float[Array, "m m"] = eqx.field(converter=_as_float)
-    B: Float[Array, "m n"] = eqx.field(converter=_as_float)
-    n_g: Float[Array, " n"] = eqx.field(converter=_as_float)
-    u_max: Float[Array, ""] = eqx.field(converter=_as_float, default=jnp.inf)
+    A: Float[Array, "m m"] = eqx.field(converter=as_float)
+    B: Float[Array, "m n"] = eqx.field(converter=as_float)
+    n_g: Float[Array, " n"] = eqx.field(converter=as_float)
+    u_max: Float[Array, ""] = eqx.field(converter=as_float, default=jnp.inf)
 
     def __check_init__(self):
         n = self.B.shape[-1]
@@ -279,7 +277,7 @@ def default_plant(payload=0.0, **overrides) -> Plant:
     return Plant(
         arm=arm,
         actuators=Actuators.uniform(arm.n_joints, **act_kw),
-        gravity=jnp.stack([0.0, 0.0, -_as_float(g)]),
+        gravity=(np if is_host_value(g) else jnp).stack([0.0, 0.0, -as_float(g)]),
         u_max=u_max,
     )
 

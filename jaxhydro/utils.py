@@ -2,13 +2,30 @@
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+
+def is_host_value(x) -> bool:
+    """True for a value that is neither a JAX array nor a tracer (a Python number, a list,
+    a NumPy array): one that stays concrete inside `jax.jit`."""
+    return not isinstance(x, (jax.Array, jax.core.Tracer))
+
+
+def as_float(x):
+    """x as a float array (the default float dtype): a NumPy array where x is a host value,
+    so that parameters built from constants stay concrete inside `jax.jit` (the fast
+    kernel folds the arm's geometry and structural zeros); a JAX array where x is one
+    (concrete or traced)."""
+    if is_host_value(x):
+        return np.asarray(x, dtype=jax.dtypes.canonicalize_dtype(float))
+    return jnp.asarray(x, dtype=float)
 
 
 def astype(tree, dtype):
-    """Cast every floating-point array leaf of `tree` to `dtype` (e.g. jnp.float32)."""
+    """Cast every floating-point array leaf of `tree` (JAX or NumPy) to `dtype` (e.g. jnp.float32)."""
 
     def cast(x):
-        if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating):
+        if isinstance(x, (jax.Array, np.ndarray)) and jnp.issubdtype(x.dtype, jnp.floating):
             return x.astype(dtype)
         return x
 

@@ -202,3 +202,25 @@ def test_simulate_batch_equals_vmap_and_shards(plant0):
     np.testing.assert_array_equal(batch.status, ref.status)
     with pytest.raises(TypeError, match="plants must be a batched jaxhydro.Plant"):
         jh.simulate_batch(jh.LinearPlant(*pismc.nominal, n_g=plant0.n_g), pismc, REF)
+
+
+def test_a_plant_built_inside_jit_keeps_the_fast_kernel_and_its_closed_form():
+    """default_plant(...) inside a jitted or vmapped function: parameters given as host
+    values stay concrete (NumPy), so the geometry and structural zeros fold as outside,
+    the default arm's closed form is found, and no fallback warning is raised; a traced
+    dimension (m2) is a traced leaf and the kernel still applies."""
+    outside = jh.default_plant()
+    key = symbolic.spec_key(karm.ArmSpec.from_arm(outside.arm, outside.gravity))
+    seen = {}
+
+    def build(xi, m2=12.0):
+        p = jh.default_plant(payload=xi, m2=m2)
+        seen[type(m2).__name__] = symbolic.spec_key(karm.ArmSpec.from_arm(p.arm, p.gravity))
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # no "using the reference rollout"
+            return jh.simulate(p, jh.PISMC.design(outside, REF), REF, t_final=0.01).summary.rms_error
+
+    jax.make_jaxpr(build)(10.0)  # traced as under jit, not compiled
+    assert seen.pop("float") == key and symbolic.load(karm.ArmSpec.from_arm(outside.arm, outside.gravity))
+    jax.make_jaxpr(jax.vmap(build))(jnp.ones(2), jnp.full(2, 12.0))  # m2 traced: still the fast kernel
+    assert list(seen.values()) != [key]  # (m2's leaf is traced, so it is not folded as a constant)

@@ -39,11 +39,12 @@ def test_unknown_parameter_lists_allowed():
 
 def test_inertia_not_psd():
     arm = jh.anthropomorphic_arm()
-    bad = arm.link_inertia.at[1].set(jnp.diag(jnp.array([1.0, -0.5, 1.0])))
+    inertia = jnp.asarray(arm.link_inertia)  # built from host values: a NumPy array
+    bad = inertia.at[1].set(jnp.diag(jnp.array([1.0, -0.5, 1.0])))
     with pytest.raises(ValueError, match="link_inertia must be positive semi-definite"):
         jh.Arm(**{**vars(arm), "link_inertia": bad})
     with pytest.raises(ValueError, match="link_inertia must be symmetric"):
-        jh.Arm(**{**vars(arm), "link_inertia": arm.link_inertia.at[1, 0, 1].set(0.3)})
+        jh.Arm(**{**vars(arm), "link_inertia": inertia.at[1, 0, 1].set(0.3)})
 
 
 def test_wrong_shapes(plant0):
