@@ -194,7 +194,6 @@ def _hitting(plant, controller: PISMC, reference, result: SimResult, width, spec
     return HittingReport(n_outside=n_out.astype(float), fraction_held=frac, n_samples=jnp.sum(alive).astype(float))
 
 
-@eqx.filter_jit
 def sampled_loop_margin(plant: Plant, controller: PISMC, reference, ts, dt: float = 1e-3, spec=None):
     """The sampled loop's margin on the reference, docs/model.md 8 (an upper bound):
 
@@ -205,9 +204,14 @@ def sampled_loop_margin(plant: Plant, controller: PISMC, reference, ts, dt: floa
     reference state; the spectral norm bounds lambda_max. Returns the largest m
     (traceable, differentiable). The true margin (||sigma|| > 0) is smaller. spec: the
     arm's `ArmSpec`, for a plant whose geometry is traced (a study's sample); by default
-    the fast kernel is used where the plant's geometry allows it.
+    the fast kernel is used where the plant's geometry allows it (resolved here, before the
+    jit traces the plant).
     """
-    spec = spec if spec is not None else _fast_spec(plant)
+    return _margin(plant, controller, reference, ts, dt, spec if spec is not None else _fast_spec(plant))
+
+
+@eqx.filter_jit
+def _margin(plant: Plant, controller: PISMC, reference, ts, dt, spec):
     width = controller.switching.width
     n = plant.n_joints
 

@@ -41,6 +41,9 @@ def test_margin_predicts_the_chattering_boundary(plant0, plant10):
     np.testing.assert_allclose(m[1.3e5] / m[1e5], 1.3, rtol=0.05)  # rho is nearly gamma2 ||Xd||
     half = float(design.sampled_loop_margin(plant10, jh.PISMC.design(plant0, REF, delta=4e4), REF, ts))
     np.testing.assert_allclose(half, m[1e5] / 2, rtol=1e-12)  # m ~ 1 / delta
+    # evaluated on the fast kernel; the array implementation gives the same margin
+    on_arrays = design._margin(plant10, jh.PISMC.design(plant0, REF, gammas=(1e3, 1e5, 1e5)), REF, ts, 1e-3, None)
+    np.testing.assert_allclose(float(on_arrays), m[1e5], rtol=1e-10)
 
 
 def test_tune_never_returns_worse_than_its_start_and_resumes(plant0, tmp_path):
