@@ -80,6 +80,10 @@ def _tune(args) -> int:
         for name in ("steps", "batch", "holdout"):
             if getattr(args, name) < 1:
                 raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
+        if args.vertices < 0:
+            raise ValueError(f"--vertices must be >= 0, got {args.vertices}")
+        if not args.max_step > 0:
+            raise ValueError(f"--max-step must be > 0, got {args.max_step}")
         if not args.learning_rate > 0:
             raise ValueError(f"--learning-rate must be > 0, got {args.learning_rate}")
         ref = CycloidalReference(**PAPER_MOTION)
@@ -88,15 +92,20 @@ def _tune(args) -> int:
                             holdout=args.holdout, seed=args.seed, learning_rate=args.learning_rate,
                             t_final=args.t_final, init=init, resume=args.resume, progress=not args.quiet,
                             cost=cost, fresh_samples=not args.fixed_batch, tune_c3=args.tune_c3,
+                            method=args.method, vertices=args.vertices, max_step=args.max_step,
                             baseline_methods=[m for m in args.baselines.split(",") if m] if args.baselines else ())  # fmt: skip
     except (ValueError, TypeError) as exc:
         print(f"jaxhydro tune: {exc}", file=sys.stderr)
         return 2
     h = report["held_out"]
-    for k in ("start", "tuned"):
+    for k in [k for k in h if isinstance(h[k], dict) and "cost" in h[k]]:
         mx, rms = h[k]["worst_joint_max_error_rad"], h[k]["worst_joint_rms_error_rad"]
-        print(f"{k:>6}: held-out worst-joint max error median {1e3 * mx['q50']:.3f} mrad, q95 {1e3 * mx['q95']:.3f}, "
-              f"RMS median {1e3 * rms['q50']:.3f} mrad, chattering {h[k]['n_chattering']}, failed {h[k]['n_failed']}")
+        print(f"{k:>11}: held-out cost {h[k]['cost']:.4g}, worst-joint max error median {1e3 * mx['q50']:.3f} mrad, "
+              f"RMS median {1e3 * rms['q50']:.3f} q99 {1e3 * rms['q99']:.3f} mrad, chattering {h[k]['n_chattering']}, "
+              f"failed {h[k]['n_failed']}")  # fmt: skip
+    for cond, blk in report["unseen"].items():
+        print(f"{cond:>11}: " + ", ".join(f"{k} cost {v['cost']:.4g} (failed {v['n_failed']}, chattering "
+                                          f"{v['n_chattering']})" for k, v in blk.items() if k != "description"))
     print(f"eval-batch cost {report['eval_cost']['start']:.4g} -> {report['eval_cost']['tuned']:.4g}; "
           f"written to {args.out}/ (gains.json, report.json, history.json, figures)")
     return 0
@@ -206,7 +215,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="adam step in log-gain units (default: %(default)s)")
     t.add_argument("--reduce", default="cvar", choices=["cvar", "mean"], help="batch reduction (default: %(default)s)")
     t.add_argument("--alpha", type=float, default=0.1, help="CVaR level: the worst fraction (default: %(default)s)")
+    t.add_argument("--method", default="adam", choices=["adam", "lbfgs"],
+                   help="adam (fresh plants each step unless --fixed-batch) or lbfgs (optax's L-BFGS direction on a "
+                   "fixed batch, a backtracking line search on the cost: no step raises it) (default: %(default)s)")
     t.add_argument("--fixed-batch", action="store_true", help="one fixed batch instead of fresh plants each step")
+    t.add_argument("--vertices", type=int, default=0,
+                   help="add up to this many vertices of the uncertainty box to every batch, so the rare corners "
+                   "where a plant fails are always seen (default: %(default)s)")
+    t.add_argument("--max-step", type=float, default=0.5,
+                   help="lbfgs: longest step in log-gain units (default: %(default)s)")
     t.add_argument("--tune-c3", action="store_true", help="also tune PISMC's surface weights c3")
     t.add_argument("--uncertainty", metavar="SPEC.json", help="as for montecarlo (default: the paper's)")
     t.add_argument("--gains", metavar="gains.json", help="start from these gains (default: the defaults)")

@@ -210,6 +210,21 @@ def sampled_loop_margin(plant: Plant, controller: PISMC, reference, ts, dt: floa
     return _margin(plant, controller, reference, ts, dt, spec if spec is not None else _fast_spec(plant))
 
 
+def top_eigenvalue(a: Float[Array, "n n"], squarings: int = 10) -> Float[Array, ""]:
+    """The largest eigenvalue of a symmetric positive semi-definite matrix: the Rayleigh
+    quotient of a^(2^squarings) v0 (power iteration by repeated squaring, each square
+    scaled to unit Frobenius norm). Plain matrix products, smooth in `a` where its top
+    eigenvalues are close or equal (where eigvalsh's derivative is not), and no LAPACK
+    call (eigvalsh inside the tuning cost hung XLA with the batch on 2 CPU devices).
+    Accurate to (lambda_2 / lambda_1)^(2^(squarings+1)) of the gap."""
+    p = a / jnp.sqrt(jnp.sum(a * a))
+    for _ in range(squarings):
+        p = p @ p
+        p = p / jnp.sqrt(jnp.sum(p * p))
+    v = p @ jnp.linspace(1.0, 2.0, a.shape[-1], dtype=a.dtype)
+    return (v @ a @ v) / (v @ v)
+
+
 @eqx.filter_jit
 def _margin(plant: Plant, controller: PISMC, reference, ts, dt, spec):
     width = controller.switching.width
@@ -221,8 +236,8 @@ def _margin(plant: Plant, controller: PISMC, reference, ts, dt, spec):
         lam = []
         for s in (1.0, -1.0):
             _, b_r = _drift_and_input_matrix(plant, spec, xd, jnp.full(n, s, xd.dtype))
-            g = b_r @ controller.b_bar_inv  # |lambda_max| <= ||g||_2, differentiable through eigvalsh
-            lam.append(jnp.sqrt(jnp.linalg.eigvalsh(g.T @ g)[-1]))
+            g = b_r @ controller.b_bar_inv  # |lambda_max| <= ||g||_2
+            lam.append(jnp.sqrt(top_eigenvalue(g.T @ g)))
         return dt * rho / width * jnp.maximum(*lam)
 
     return jnp.max(jax.vmap(at)(jnp.asarray(ts)))

@@ -82,3 +82,42 @@ def test_baselines_spend_their_budget_on_the_same_cost(plant0):
         assert r["best_cost"] <= start
         again = tuning.initial_gains("pismc", plant0, REF, r["gains"])
         assert float(tuning.forward(obj, again, draws)[0]) == pytest.approx(r["best_cost"], rel=1e-9)
+
+
+def test_the_cost_gradient_matches_central_differences_on_every_tunable_parameter(plant0):
+    """Every raw gain of PISMC (poles, gammas, delta, c3; boundary layer, float64): reverse
+    mode through design + checkpointed rollout + CVaR cost against central differences
+    of the same cost, relative error below 1e-4 (h = 1e-3 in log units: below that the
+    difference is rounding, above it truncation)."""
+    from jax.flatten_util import ravel_pytree
+
+    unc = Uncertainty.paper_default()
+    g0 = tuning.initial_gains("pismc", plant0, REF, tune_c3=True)
+    obj = tuning.make_objective(plant0, g0, REF, unc, t_final=0.2)
+    draws = tuning.evaluation_draws(unc, plant0, 0, 2)
+    (_, aux), grad = tuning.value_and_grad(obj, g0, draws)
+    assert float(aux["terms"]["tracking"]) > 0
+    flat, unravel = ravel_pytree(g0)
+    g = np.asarray(ravel_pytree(grad)[0])
+    assert flat.shape == (16,)  # 9 poles, 3 gammas, delta, 3 surface weights
+    h = 1e-3
+    cost = lambda x: float(tuning.forward(obj, unravel(x), draws)[0])
+    fd = np.array([(cost(flat.at[i].add(h)) - cost(flat.at[i].add(-h))) / (2 * h) for i in range(flat.size)])
+    assert np.all(np.abs(g) > 0)
+    np.testing.assert_allclose(g, fd, rtol=1e-4)
+
+
+def test_lbfgs_never_raises_the_batch_cost_and_counts_what_it_spends(plant0):
+    unc = Uncertainty.paper_default()
+    res = tuning.tune(plant0, "pismc", REF, unc, method="lbfgs", steps=3, **KW)
+    costs = [h["cost"] for h in res.history]
+    assert all(b <= a for a, b in zip(costs, costs[1:]))  # the same fixed batch: an Armijo decrease each step
+    assert all(h["trial_cost"] < h["cost"] for h in res.history if h["accepted"])
+    spent = res.rollouts()
+    assert spent["gradient"] == 3 * 2  # one value-and-gradient of the batch of 2 per step
+    trials = sum(h["trials"] for h in res.history)
+    scored = sum("eval_cost" in h for h in res.history) + 1  # the start is scored too
+    assert spent["forward"] == 2 * (trials + scored)
+    assert res.best_eval <= res.start_eval
+    with pytest.raises(ValueError, match="method must be one of"):
+        tuning.tune(plant0, "pismc", REF, unc, method="sgd", steps=1, **KW)

@@ -129,3 +129,24 @@ def test_chattering_detector_on_synthetic_inputs():
         np.testing.assert_allclose(s.u_high_frequency[0], hf, rtol=1e-12, atol=1e-15)
         assert bool(s.chattering[0]) == (name == "flip")
     assert not bool(chattering(jnp.asarray(0.3), jnp.asarray(0.3), jnp.asarray(10.0)))  # below the floor
+
+
+def test_vertices_are_the_corners_of_the_support_box(plant0):
+    unc = Uncertainty.from_json(SPEC)  # payload, beta_e, Kt per joint: 2^3 corners
+    v = unc.vertices(plant0)
+    box = unc.draw_box(plant0)
+    assert {n: a.shape for n, a in v.items()} == {"Kt": (8, 3), "beta_e": (8,), "payload": (8,)}
+    corners = set()
+    for i in range(8):
+        key = []
+        for n, (lo, hi) in box.items():
+            at_lo, at_hi = np.all(v[n][i] == lo), np.all(v[n][i] == hi)  # a per-joint draw: all joints together
+            assert at_lo != at_hi
+            key.append(at_hi)
+        corners.add(tuple(key))
+    assert len(corners) == 8  # every corner once
+    some = unc.vertices(plant0, max_vertices=5, seed=3)
+    assert len(some["payload"]) == 5
+    assert len({(float(some["payload"][i]), float(some["beta_e"][i]), float(some["Kt"][i, 0])) for i in range(5)}) == 5
+    with pytest.raises(ValueError, match="max_vertices must be an integer >= 1"):
+        unc.vertices(plant0, max_vertices=0)

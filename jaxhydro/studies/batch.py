@@ -99,7 +99,17 @@ def run_batch(rollout: SampleRollout, values: dict, devices=None) -> dict:
     pad = (-k) % len(devices)
     if pad:
         values = {n: np.concatenate([v, np.repeat(v[-1:], pad, 0)]) for n, v in values.items()}
-    sharding = NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
-    values = jax.device_put({n: jnp.asarray(v) for n, v in values.items()}, sharding)
-    out = jax.device_get(_run_batch(rollout, values))
+    out = jax.device_get(_run_batch(rollout, shard(values, devices)))
     return {n: np.asarray(v)[:k] for n, v in out.items()}
+
+
+def shard(values: dict, devices=None) -> dict:
+    """`values` (name -> (K, ...)) placed with the batch axis split over `devices`
+    (default: this process's local devices) on a 1-D mesh; K must divide evenly, else
+    the arrays stay on the default device."""
+    devices = devices or jax.local_devices()
+    k = len(next(iter(values.values())))
+    values = {n: jnp.asarray(v) for n, v in values.items()}
+    if len(devices) == 1 or k % len(devices):
+        return values
+    return jax.device_put(values, NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch")))

@@ -39,11 +39,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from jax.sharding import Mesh, PartitionSpec as P
 
 from .. import design as design_lib
 from ..ijc import DEFAULT_POLES as IJC_POLES, IJC
 from ..pismc import DEFAULT_DELTA, DEFAULT_GAMMAS, DEFAULT_POLES as PISMC_POLES, PISMC
 from ..rollout import Status
+from . import batch as batch_lib
 from .batch import SampleRollout
 
 
@@ -175,44 +177,119 @@ class Objective(eqx.Module):
     cost: Cost
     t_final: float = eqx.field(static=True)
     margin_ts: jax.Array
+    mesh: object = eqx.field(static=True, default=None)  # a 1-D "batch" mesh: samples split over its devices
 
-    def __call__(self, gains, draws):
+    def per_sample(self, gains, draws) -> dict:
+        """Each sample's cost and what it is made of: cost, terms (name -> (K,)), ok,
+        chattering, status, margin (PISMC, else 0), worst_rms / worst_max (rad, the
+        worst joint), tv (V, TV(U) summed over the joints), pressure (peak |P_L| / Ps)."""
         ctrl = gains.design(self.nominal, self.reference)
         ro = eqx.tree_at(lambda r: r.controller, self.rollout, ctrl)
 
-        def one(d):
+        def one(ro, d):
             values = self.uncertainty_values(d)
             plant = ro.plant_for(values)  # built once: the rollout and the margin share it
-            cost, terms, ok, chattering = self.cost.per_sample(ro.simulate(plant), plant, self.t_final)
+            result = ro.simulate(plant)
+            cost, terms, ok, chattering = self.cost.per_sample(result, plant, self.t_final)
             margin = jnp.zeros((), cost.dtype)
             if isinstance(ctrl, PISMC):  # on this sample's plant: a stiffer one has less margin
                 margin = design_lib.sampled_loop_margin(plant, ctrl, self.reference, self.margin_ts, spec=ro.spec)
                 terms["margin"] = self.cost.margin * jax.nn.relu(margin - self.cost.margin_cap) ** 2
                 cost = cost + terms["margin"]
-            return cost, terms, ok, chattering, margin
+            s = result.summary
+            return dict(cost=cost, terms=terms, ok=ok, chattering=chattering & ok, status=result.status,
+                        margin=margin, worst_rms=jnp.max(s.rms_error), worst_max=jnp.max(s.max_error),
+                        tv=jnp.sum(s.u_total_variation),
+                        pressure=jnp.max(s.peak_load_pressure / plant.actuators.Ps))  # fmt: skip
 
-        costs, terms, ok, chattering, margin = jax.vmap(one)(draws)
-        total = self.cost.reduce_batch(costs)
-        aux = dict(terms={k: jnp.mean(v) for k, v in terms.items()}, n_failed=jnp.sum(~ok), margin=jnp.max(margin),
-                   n_chattering=jnp.sum(chattering & ok))  # fmt: skip
+        per_sample = jax.vmap(one, in_axes=(None, 0))
+        n = len(next(iter(draws.values())))
+        if self.mesh is not None and self.mesh.size > 1 and n % self.mesh.size == 0:
+            # each device runs its share as its own program: no collective inside the loop (the
+            # partitioner's collectives around the margin's eigvalsh deadlocked on 2 CPU devices)
+            per_sample = jax.shard_map(per_sample, mesh=self.mesh, in_specs=(P(), P("batch")), out_specs=P("batch"),
+                                       check_vma=False)
+        return per_sample(ro, draws)
+
+    def __call__(self, gains, draws):
+        s = self.per_sample(gains, draws)
+        total = self.cost.reduce_batch(s["cost"])
+        aux = dict(terms={k: jnp.mean(v) for k, v in s["terms"].items()}, n_failed=jnp.sum(~s["ok"]),
+                   margin=jnp.max(s["margin"]), n_chattering=jnp.sum(s["chattering"]))  # fmt: skip
         return total, aux
 
 
-def make_objective(plant, gains, reference, uncertainty, t_final=3.0, dt=1e-3, cost: Cost | None = None) -> Objective:
+def make_objective(plant, gains, reference, uncertainty, t_final=3.0, dt=1e-3, cost: Cost | None = None,
+                   devices=None) -> Objective:  # fmt: skip
     """The batch cost `objective(gains, draws) -> (cost, aux)` of `tune`, for gains of the
-    kind of `gains` (the start), plants from `uncertainty` around the nominal `plant`."""
+    kind of `gains` (the start), plants from `uncertainty` around the nominal `plant`; a
+    batch that divides evenly is split over `devices` (default: the local devices)."""
     from .worstcase import _Hashable, _Values
 
     n_steps = int(round(t_final / dt))
     ro = SampleRollout.build(plant, gains.design(plant, reference), reference, uncertainty, t_final, dt,
                              save_every=n_steps, checkpoint=True)  # fmt: skip
     return Objective(ro, reference, plant, _Values(_Hashable(uncertainty), plant), cost if cost is not None else Cost(),
-                     float(t_final), jnp.linspace(0.0, t_final, 61))  # fmt: skip
+                     float(t_final), jnp.linspace(0.0, t_final, 61),
+                     Mesh(np.array(devices or jax.local_devices()), ("batch",)))  # fmt: skip
 
 
-def evaluation_draws(uncertainty, plant, seed, batch):
-    """The fixed evaluation batch `tune` scores gains on (seed as given to `tune`)."""
-    return uncertainty.draws(jax.random.fold_in(jax.random.PRNGKey(seed), 1), np.arange(batch), plant)
+def _with_vertices(draws, uncertainty, plant, vertices):
+    if not vertices:
+        return draws
+    v = uncertainty.vertices(plant, max_vertices=vertices)
+    return {n: np.concatenate([np.asarray(draws[n]), v[n]]) for n in draws}
+
+
+def evaluation_draws(uncertainty, plant, seed, batch, vertices=0):
+    """The fixed evaluation batch `tune` scores gains on (seed as given to `tune`): `batch`
+    random plants, then up to `vertices` vertices of the support (`Uncertainty.vertices`)."""
+    d = uncertainty.draws(jax.random.fold_in(jax.random.PRNGKey(seed), 1), np.arange(batch), plant)
+    return _with_vertices(d, uncertainty, plant, vertices)
+
+
+def training_draws(uncertainty, plant, seed, batch, step=None, vertices=0):
+    """The plants of one tuning step: the fixed training batch (step None) or step's fresh
+    one, `batch` random plants each, then up to `vertices` vertices of the support."""
+    key = jax.random.PRNGKey(seed)
+    if step is None:
+        d = uncertainty.draws(jax.random.fold_in(key, 2), np.arange(batch), plant)
+    else:
+        d = uncertainty.draws(jax.random.fold_in(key, 3), np.arange(step * batch, (step + 1) * batch), plant)
+    return _with_vertices(d, uncertainty, plant, vertices)
+
+
+@eqx.filter_jit
+def _per_sample(objective: Objective, gains, draws):
+    return objective.per_sample(gains, draws)
+
+
+def assess(objective: Objective, gains, draws: dict, chunk: int = 256) -> dict:
+    """The cost of `gains` over `draws` (name -> (K, ...), e.g. held-out plants), reduced
+    like the tuning cost (CVaR or mean), with the statistics of the finished samples:
+    worst-joint max and RMS error (rad), TV(U) summed over the joints (V), peak
+    |P_L| / Ps; failures by status; chattering count. Run `chunk` samples at a time
+    (one compiled shape, the last chunk padded)."""
+    from .montecarlo import FAILURES, _stats
+
+    k = len(next(iter(draws.values())))
+    parts = []
+    for lo in range(0, k, chunk):
+        part = {n: np.asarray(v[lo: lo + chunk]) for n, v in draws.items()}
+        m = len(next(iter(part.values())))
+        if m < chunk and k > chunk:
+            part = {n: np.concatenate([v, np.repeat(v[-1:], chunk - m, 0)]) for n, v in part.items()}
+        out = jax.device_get(_per_sample(objective, gains, batch_lib.shard(part)))
+        parts.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[:m], out))
+    s = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)
+    ok = s["ok"]
+    return dict(
+        n_samples=k, cost=float(objective.cost.reduce_batch(jnp.asarray(s["cost"]))),
+        mean_cost=float(np.mean(s["cost"])), n_failed=int((~ok).sum()), n_chattering=int(s["chattering"].sum()),
+        failures={name: int((s["status"] == code).sum()) for code, name in FAILURES.items()},
+        worst_joint_max_error_rad=_stats(s["worst_max"][ok]), worst_joint_rms_error_rad=_stats(s["worst_rms"][ok]),
+        u_total_variation_volt=_stats(s["tv"][ok]), peak_load_pressure_over_ps=_stats(s["pressure"][ok]),
+    )  # fmt: skip
 
 
 @eqx.filter_jit
@@ -245,39 +322,80 @@ class TuneResult:
     start_eval: float
     warnings: list
     wall_s: float
+    start_rollouts: int = 0  # forward sample rollouts spent scoring the start
+
+    def rollouts(self) -> dict:
+        """Sample rollouts spent in all: {"gradient": ..., "forward": ...}."""
+        out = dict(gradient=0, forward=self.start_rollouts)
+        for h in self.history:
+            for k in out:
+                out[k] += h.get("rollouts", {}).get(k, 0)
+        return out
 
 
-def tune(plant, controller: str, reference, uncertainty, *, optimizer=None, steps=200, batch=64,
+def _axpy(a, x, y):
+    """a x + y over pytrees of gains."""
+    return jax.tree_util.tree_map(lambda u, v: a * u + v, x, y)
+
+
+def _dot(x, y) -> float:
+    return float(sum(float(np.sum(np.asarray(u) * np.asarray(v)))
+                     for u, v in zip(jax.tree_util.tree_leaves(x), jax.tree_util.tree_leaves(y))))  # fmt: skip
+
+
+_LBFGS = optax.chain(optax.scale_by_lbfgs(memory_size=10), optax.scale(-1.0))  # the direction -H g
+_lbfgs_update = jax.jit(_LBFGS.update)
+METHODS = ("adam", "lbfgs")
+
+
+def _size(draws) -> int:
+    return len(next(iter(draws.values())))
+
+
+def tune(plant, controller: str, reference, uncertainty, *, method="adam", optimizer=None, steps=200, batch=64,
          fresh_samples=True, seed=0, t_final=3.0, dt=1e-3, init: dict | None = None, tune_c3=False,
-         cost: Cost | None = None, clip=1.0, eval_every=10, eval_batch=None, check_every=25, jump_factor=5.0,
-         max_rejections=10, checkpoint_every=10, out=None, resume=False, progress=True, log=print) -> TuneResult:  # fmt: skip
+         cost: Cost | None = None, vertices=0, clip=1.0, max_step=0.5, max_backtracks=8, eval_every=10,
+         eval_batch=None, check_every=25, jump_factor=5.0, max_rejections=10, checkpoint_every=10, out=None,
+         resume=False, progress=True, log=print) -> TuneResult:  # fmt: skip
     """Tune `controller` ('pismc' or 'ijc') on `plant` (the nominal) against `uncertainty`.
 
-    optimizer: an optax transformation (default adam(0.02)) applied after clipping
-    the gradient's global norm to `clip`. batch: plants per step (fresh samples each
-    step unless fresh_samples=False). init: a gains dict to start from (default:
-    the controller's defaults). Returns a `TuneResult`; with `out`, writes
-    out/checkpoint.pkl and out/history.json every `checkpoint_every` steps.
+    method "adam": `optimizer` (an optax transformation, default adam(0.02)) after
+    clipping the gradient's global norm to `clip`, on `batch` plants per step (fresh
+    samples each step unless fresh_samples=False). method "lbfgs": optax's L-BFGS
+    direction on the fixed batch, its length capped at `max_step` (log-gain units)
+    and halved until the batch cost decreases (Armijo; at most `max_backtracks`
+    forward evaluations): no step raises the cost, a chattering cliff included.
+    vertices: every batch (and the evaluation batch) also holds up to this many
+    vertices of the support (`Uncertainty.vertices`): the rare corners where a
+    plant fails are always seen. init: a gains dict to start from (default: the
+    controller's defaults). Each history record counts the sample rollouts spent
+    (`rollouts`: "gradient" through value-and-gradient, "forward" cost only).
+    Returns a `TuneResult`; with `out`, writes out/checkpoint.pkl and
+    out/history.json every `checkpoint_every` steps.
     """
     for name, v, lo in (("steps", steps, 1), ("batch", batch, 1), ("eval_every", eval_every, 1),
-                        ("checkpoint_every", checkpoint_every, 1)):  # fmt: skip
+                        ("checkpoint_every", checkpoint_every, 1), ("vertices", vertices, 0),
+                        ("max_backtracks", max_backtracks, 1)):  # fmt: skip
         if not isinstance(v, (int, np.integer)) or v < lo:
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
-    optimizer = optax.chain(optax.clip_by_global_norm(clip), optimizer or optax.adam(0.02))
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    if method == "lbfgs" and optimizer is not None:
+        raise ValueError("method 'lbfgs' takes no optimizer (its step is set by the line search: max_step)")
+    if not max_step > 0:
+        raise ValueError(f"max_step must be > 0 (log-gain units), got {max_step}")
+    fresh_samples = fresh_samples and method == "adam"
+    optimizer = optax.chain(optax.clip_by_global_norm(clip), optimizer or optax.adam(0.02)) if method == "adam" else _LBFGS
     gains0 = initial_gains(controller, plant, reference, init, tune_c3)
     objective = make_objective(plant, gains0, reference, uncertainty, t_final, dt, cost)
-    key = jax.random.PRNGKey(seed)
-    eval_draws = evaluation_draws(uncertainty, plant, seed, eval_batch or batch)
-    fixed = uncertainty.draws(jax.random.fold_in(key, 2), np.arange(batch), plant)
+    eval_draws = batch_lib.shard(evaluation_draws(uncertainty, plant, seed, eval_batch or batch, vertices))
+    fixed = batch_lib.shard(training_draws(uncertainty, plant, seed, batch, vertices=vertices))
 
     def batch_draws(k):
-        if not fresh_samples:
-            return fixed
-        return uncertainty.draws(jax.random.fold_in(key, 3), np.arange(k * batch, (k + 1) * batch), plant)
+        return batch_lib.shard(training_draws(uncertainty, plant, seed, batch, k, vertices)) if fresh_samples else fixed
 
     def score(g):
-        (v, _), _ = value_and_grad(objective, g, eval_draws)
-        return float(v)
+        return float(forward(objective, g, eval_draws)[0])
 
     ckpt = pathlib.Path(out) / "checkpoint.pkl" if out is not None else None
     start = time.perf_counter()
@@ -292,27 +410,47 @@ def tune(plant, controller: str, reference, uncertainty, *, optimizer=None, step
         best, best_eval, history, lr_scale, k0, warnings = gains0, start_eval, [], 1.0, 0, []
     from tqdm.auto import tqdm
 
-    bar = tqdm(range(k0, steps), desc=f"tune {controller}", disable=not progress, initial=k0, total=steps)
+    bar = tqdm(range(k0, steps), desc=f"tune {controller} ({method})", disable=not progress, initial=k0, total=steps)
     rejections = 0
     last_good = (gains, opt_state)
     for k in bar:
         draws = batch_draws(k)
         (value, aux), grad = value_and_grad(objective, gains, draws)
         value, gnorm = float(value), _norm(grad)
+        spent = dict(gradient=_size(draws), forward=0)
         accepted = [h for h in history if h["accepted"]]
         recent = [h["cost"] for h in accepted[-10:]]
         norms = [h["grad_norm"] for h in accepted[-10:]]
         reason = None
         if not (np.isfinite(value) and _finite(grad)):
             reason = "non-finite cost or gradient"
-        elif recent and value > jump_factor * np.median(recent):
+        elif method == "adam" and recent and value > jump_factor * np.median(recent):
             reason = f"cost jumped {value / np.median(recent):.1f}x (a chattering cliff?)"
-        elif len(norms) >= 3 and gnorm > 1e3 * np.median(norms):
+        elif method == "adam" and len(norms) >= 3 and gnorm > 1e3 * np.median(norms):
             reason = f"gradient norm {gnorm:.3g} exploded ({gnorm / np.median(norms):.0f}x its recent median)"
         rec = dict(step=k, cost=value, grad_norm=gnorm, accepted=reason is None, reason=reason,
                    margin=float(aux["margin"]), n_failed=int(aux["n_failed"]), n_chattering=int(aux["n_chattering"]),
-                   terms={t: float(v) for t, v in aux["terms"].items()}, gains=gains.to_json())  # fmt: skip
-        if reason is None:
+                   terms={t: float(v) for t, v in aux["terms"].items()}, gains=gains.to_json(), rollouts=spent)  # fmt: skip
+        if reason is None and method == "lbfgs":
+            new, opt_state, info = _line_search(objective, gains, grad, value, draws, opt_state, max_step,
+                                                max_backtracks)  # fmt: skip
+            spent["forward"] += info.pop("forward_rollouts")
+            rec.update(info)
+            if new is None:
+                rejections += 1
+                rec["accepted"] = False
+                rec["reason"] = reason = info["line_search"]
+                warnings.append(f"step {k}: {reason}; L-BFGS memory reset")
+                if rejections >= 2:
+                    warnings.append(f"stopped at step {k}: no decrease along the gradient either (converged, or at "
+                                    "a chattering cliff where the gradient no longer describes the cost)")  # fmt: skip
+                    history.append(rec)
+                    if ckpt is not None:
+                        _save(ckpt, (gains, opt_state, history, best, best_eval, start_eval, lr_scale, k + 1, warnings))
+                    break
+            else:
+                rejections, gains = 0, new
+        elif reason is None:
             rejections = 0
             last_good = (gains, opt_state)
             updates, opt_state = optimizer.update(grad, opt_state, gains)
@@ -320,6 +458,7 @@ def tune(plant, controller: str, reference, uncertainty, *, optimizer=None, step
             new = optax.apply_updates(gains, updates)
             if k % check_every == 0 and gnorm > 0:
                 rec["directional_check"] = _directional_check(objective, gains, grad, draws, value)
+                spent["forward"] += 2 * _size(draws)
                 if not rec["directional_check"]["agrees"]:
                     warnings.append(f"step {k}: the gradient disagrees with a finite difference along it "
                                     f"({rec['directional_check']}); the loop may be past the chattering boundary")  # fmt: skip
@@ -332,9 +471,12 @@ def tune(plant, controller: str, reference, uncertainty, *, optimizer=None, step
             if rejections >= max_rejections:
                 warnings.append(f"stopped after {rejections} rejected steps in a row")
                 history.append(rec)
+                if ckpt is not None:
+                    _save(ckpt, (gains, opt_state, history, best, best_eval, start_eval, lr_scale, k + 1, warnings))
                 break
         if (k + 1) % eval_every == 0 or k + 1 == steps:
             e = score(gains)
+            spent["forward"] += _size(eval_draws)
             rec["eval_cost"] = e
             if np.isfinite(e) and e < best_eval:
                 best, best_eval = gains, e
@@ -343,22 +485,50 @@ def tune(plant, controller: str, reference, uncertainty, *, optimizer=None, step
         if ckpt is not None and ((k + 1) % checkpoint_every == 0 or k + 1 == steps):
             _save(ckpt, (gains, opt_state, history, best, best_eval, start_eval, lr_scale, k + 1, warnings))
     bar.close()
+    if history and "eval_cost" not in history[-1] and history[-1]["step"] >= 0:  # stopped early: score the last
+        e = score(gains)
+        history[-1]["eval_cost"] = e
+        history[-1]["rollouts"]["forward"] += _size(eval_draws)
+        if np.isfinite(e) and e < best_eval:
+            best, best_eval = gains, e
     for w in warnings[-5:]:
         log("  " + w)
-    return TuneResult(best, gains0, history, best_eval, start_eval, warnings, time.perf_counter() - start)
+    return TuneResult(best, gains0, history, best_eval, start_eval, warnings, time.perf_counter() - start,
+                      _size(eval_draws))  # fmt: skip
+
+
+def _line_search(objective, gains, grad, value, draws, state, max_step, max_backtracks):
+    """One L-BFGS step: the direction from optax's L-BFGS memory (steepest descent where
+    it is not a descent direction), its length capped at max_step and halved until the
+    cost falls by the Armijo condition. Returns (new gains or None, state, info)."""
+    direction, new_state = _lbfgs_update(grad, state, gains)
+    slope = _dot(grad, direction)
+    if not (np.isfinite(slope) and slope < 0):  # curvature lost (non-convex): restart the memory
+        direction, slope = jax.tree_util.tree_map(lambda g: -g, grad), -_norm(grad) ** 2
+        new_state = _LBFGS.init(gains)
+    length = _norm(direction)
+    alpha = min(1.0, max_step / length) if length > 0 else 0.0
+    n = 0
+    for _ in range(max_backtracks):
+        trial = _axpy(alpha, direction, gains)
+        f = float(forward(objective, trial, draws)[0])
+        n += 1
+        if np.isfinite(f) and f <= value + 1e-4 * alpha * slope:
+            return trial, new_state, dict(step_length=alpha * length, trial_cost=f, trials=n,
+                                          forward_rollouts=n * _size(draws))  # fmt: skip
+        alpha *= 0.5
+    return None, _LBFGS.init(gains), dict(line_search=f"no decrease along the L-BFGS direction in {n} halvings",
+                                          trials=n, forward_rollouts=n * _size(draws))  # fmt: skip
 
 
 def _directional_check(objective, gains, grad, draws, value, rel_step=1e-3):
     """Compare the gradient along its own direction with a central difference of the cost."""
-    leaves = jax.tree_util.tree_leaves(grad)
-    gnorm = np.sqrt(sum(float(np.sum(np.asarray(x) ** 2)) for x in leaves))
+    gnorm = _norm(grad)
     direction = jax.tree_util.tree_map(lambda g: g / gnorm, grad)
     h = rel_step
-    plus = jax.tree_util.tree_map(lambda p, d: p + h * d, gains, direction)
-    minus = jax.tree_util.tree_map(lambda p, d: p - h * d, gains, direction)
-    (fp, _), _ = value_and_grad(objective, plus, draws)
-    (fm, _), _ = value_and_grad(objective, minus, draws)
-    fd = (float(fp) - float(fm)) / (2 * h)
+    fp = float(forward(objective, _axpy(h, direction, gains), draws)[0])
+    fm = float(forward(objective, _axpy(-h, direction, gains), draws)[0])
+    fd = (fp - fm) / (2 * h)
     return dict(gradient=gnorm, finite_difference=fd, agrees=bool(np.isfinite(fd) and abs(fd - gnorm) <= 0.5 * abs(gnorm)))
 
 
@@ -373,44 +543,104 @@ def _save(path, state):
 
 
 # --- the CLI's whole job: tune, evaluate on held-out plants, write the report ----------
+def unseen_conditions(reference, uncertainty) -> dict:
+    """Conditions the tuner never sees: name -> (description, reference, uncertainty).
+    faster: the same motion in 90 % of the time (accelerations x1.23: the default gains
+    already chatter on a quarter of the plants there, and nearly all at 80 %); heavier: payload
+    10-15 kg (the tuned box ends at 10); weaker: supply pressure and bulk modulus at
+    75-90 % of nominal (the box: 90-110 %)."""
+    from ..reference import CycloidalReference
+    from .uncertainty import Uncertainty, Uniform
+
+    d = uncertainty.dists
+    return {
+        "faster": ("the motion in 90 % of its time", CycloidalReference(reference.q_start, reference.q_goal,
+                                                                          0.9 * reference.duration), uncertainty),
+        "heavier": ("payload uniform 10-15 kg", reference, Uncertainty({**d, "payload": Uniform(10.0, 15.0)})),
+        "weaker": ("Ps and beta_e uniform 0.75-0.9 x nominal", reference,
+                   Uncertainty({**d, "Ps": Uniform(0.75, 0.9, relative=True),
+                                "beta_e": Uniform(0.75, 0.9, relative=True)})),
+    }  # fmt: skip
+
+
+def evaluate(plant, reference, uncertainty, candidates: dict, n_samples=512, seed=10_000, t_final=3.0, dt=1e-3,
+             cost=None, conditions=None) -> dict:  # fmt: skip
+    """`assess` every candidate (name -> gains) on `n_samples` independent plants (the
+    held-out set, `seed`) and under each unseen condition (`unseen_conditions` by
+    default). Returns {"held_out": {name: assessment}, "unseen": {condition:
+    {"description", name: assessment}}}."""
+    conditions = unseen_conditions(reference, uncertainty) if conditions is None else conditions
+    g0 = next(iter(candidates.values()))
+    out = {}
+    for cond, (desc, ref, unc) in [("held_out", ("the tuning box", reference, uncertainty))] + list(conditions.items()):
+        objective = make_objective(plant, g0, ref, unc, t_final, dt, cost)
+        draws = unc.draws(jax.random.PRNGKey(seed), np.arange(n_samples), plant)
+        out[cond] = dict(description=desc, **{name: assess(objective, g, draws) for name, g in candidates.items()})
+    return dict(held_out=out.pop("held_out"), unseen=out)
+
+
+def verdict(evaluation: dict, start="start") -> dict:
+    """Each candidate against the start: held-out cost drop, held-out q99 worst-joint RMS
+    ratio, and per unseen condition the cost ratio, the q99 RMS ratio, the TV(U) median
+    ratio (chattering: > 2), chattering and failed counts."""
+    def ratios(block, name):
+        a, b = block[start], block[name]
+        q = lambda x: x["worst_joint_rms_error_rad"]["q99"]
+        tv = lambda x: x["u_total_variation_volt"]["q50"]
+        return dict(cost_ratio=b["cost"] / a["cost"], rms_q99_ratio=(q(b) / q(a)) if q(a) and q(b) else None,
+                    tv_median_ratio=(tv(b) / tv(a)) if tv(a) and tv(b) else None, n_chattering=b["n_chattering"],
+                    n_failed=b["n_failed"])  # fmt: skip
+
+    names = [n for n in evaluation["held_out"] if n not in (start, "description")]
+    return {name: dict(held_out=ratios(evaluation["held_out"], name),
+                       unseen={c: ratios(blk, name) for c, blk in evaluation["unseen"].items()}) for name in names}
+
+
 def run(plant, controller, reference, uncertainty, out, *, steps=200, batch=64, holdout=512, seed=0,
         learning_rate=0.02, t_final=3.0, dt=1e-3, init=None, resume=False, progress=True, log=print,
-        baseline_methods=(), **kw) -> dict:  # fmt: skip
-    """`tune`, then a Monte Carlo on `holdout` independent plants with the start and the
-    tuned gains; writes out/gains.json, out/report.json, out/history.json and figures."""
+        baseline_methods=(), method="adam", **kw) -> dict:  # fmt: skip
+    """`tune`, then the start, the tuned gains (and the baselines' at the same budget)
+    on `holdout` independent plants and under `unseen_conditions`; writes
+    out/gains.json, out/report.json, out/history.json and figures."""
     from .. import plotting
     from . import montecarlo
 
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    res = tune(plant, controller, reference, uncertainty, optimizer=optax.adam(learning_rate), steps=steps,
+    optimizer = optax.adam(learning_rate) if method == "adam" else None
+    res = tune(plant, controller, reference, uncertainty, method=method, optimizer=optimizer, steps=steps,
                batch=batch, seed=seed, t_final=t_final, dt=dt, init=init, out=out, resume=resume,
                progress=progress, log=log, **kw)  # fmt: skip
     gains = res.gains.to_json()
     (out / "gains.json").write_text(json.dumps(gains, indent=1))
-    log(f"  held-out evaluation: {holdout} plants, start and tuned gains")
-    ctrls = {"start": res.start.design(plant, reference), "tuned": res.gains.design(plant, reference)}
-    mc = montecarlo.monte_carlo(plant, ctrls, reference, uncertainty, holdout, seed=seed + 10_000,
-                                chunk=min(holdout, 1024), t_final=t_final, dt=dt, progress=progress)  # fmt: skip
-    held = {k: {m: mc.summary["controllers"][k][m] for m in ("worst_joint_max_error_rad", "worst_joint_rms_error_rad",
-                                                              "n_failed", "n_chattering", "failures")}
-            for k in ctrls}  # fmt: skip
+    candidates = {"start": res.start, "tuned": res.gains}
     report = dict(
-        controller=controller, steps=steps, batch=batch, seed=seed, learning_rate=learning_rate, t_final=t_final,
-        uncertainty=uncertainty.to_json(), start_gains=res.start.to_json(), tuned_gains=gains,
-        eval_cost=dict(start=res.start_eval, tuned=res.best_eval), wall_s=res.wall_s, warnings=res.warnings,
-        held_out=dict(n_samples=holdout, seed=seed + 10_000, **held),
+        controller=controller, method=method, steps=steps, batch=batch, vertices=kw.get("vertices", 0), seed=seed,
+        learning_rate=learning_rate, t_final=t_final, uncertainty=uncertainty.to_json(),
+        start_gains=res.start.to_json(), tuned_gains=gains, eval_cost=dict(start=res.start_eval, tuned=res.best_eval),
+        wall_s=res.wall_s, rollouts=res.rollouts(), warnings=res.warnings,
         rejected_steps=sum(not h["accepted"] for h in res.history),
     )  # fmt: skip
     if baseline_methods:
         report["baselines"] = _compare(plant, controller, reference, uncertainty, res, batch, seed, t_final, dt,
-                                       kw.get("cost"), baseline_methods, out, log)  # fmt: skip
+                                       kw.get("cost"), kw.get("vertices", 0), baseline_methods, out, log)  # fmt: skip
+        for m, r in report["baselines"].items():
+            if isinstance(r, dict) and "gains" in r:
+                candidates[m] = initial_gains(controller, plant, reference, r["gains"])
+    log(f"  held-out evaluation: {holdout} plants and {len(unseen_conditions(reference, uncertainty))} unseen "
+        f"conditions, {', '.join(candidates)}")  # fmt: skip
+    ev = evaluate(plant, reference, uncertainty, candidates, holdout, seed + 10_000, t_final, dt, kw.get("cost"))
+    report.update(held_out=dict(n_samples=holdout, seed=seed + 10_000, **ev["held_out"]), unseen=ev["unseen"],
+                  verdict=verdict(ev))  # fmt: skip
     (out / "report.json").write_text(json.dumps(report, indent=1))
-    plotting.curves({"batch cost (accepted steps)": ([h["step"] for h in res.history if h["accepted"]],
-                                                     [h["cost"] for h in res.history if h["accepted"]]),
-                     "evaluation-batch cost": ([h["step"] for h in res.history if "eval_cost" in h],
-                                               [h["eval_cost"] for h in res.history if "eval_cost" in h])},
-                    out / "fig_cost.png", xlabel="step", ylabel="cost", title=f"tuning {controller}")  # fmt: skip
+    acc = [h for h in res.history if h["accepted"]]
+    scored = [h for h in res.history if "eval_cost" in h]
+    plotting.curves({"batch cost (accepted steps)": ([h["step"] for h in acc], [h["cost"] for h in acc]),
+                     "evaluation-batch cost": ([h["step"] for h in scored], [h["eval_cost"] for h in scored])},
+                    out / "fig_cost.png", xlabel="step", ylabel="cost", title=f"tuning {controller} ({method})")  # fmt: skip
+    ctrls = {"start": res.start.design(plant, reference), "tuned": res.gains.design(plant, reference)}
+    mc = montecarlo.monte_carlo(plant, ctrls, reference, uncertainty, holdout, seed=seed + 10_000,
+                                chunk=min(holdout, 1024), t_final=t_final, dt=dt, progress=progress)  # fmt: skip
     bands = {f"{controller} {k}": montecarlo.envelope(mc.metrics[k]) for k in ctrls}
     plotting.error_envelopes(mc.t_envelope, bands, out / "fig_envelopes.png",
                              f"Held-out plants ({holdout}): start against tuned gains")  # fmt: skip
@@ -485,32 +715,41 @@ def baselines(objective: Objective, gains0, draws, budget_rollouts: int, *, meth
     return out
 
 
-def _compare(plant, controller, reference, uncertainty, res, batch, seed, t_final, dt, cost, methods, out, log):
-    """The gradient run against the baselines at an equal budget of forward-rollout
-    equivalents, on the tuner's evaluation batch; writes out/baselines.json and a figure."""
+def forward_equivalents(rollouts: dict, ratio: float) -> float:
+    """Sample rollouts in forward-rollout equivalents: a gradient one costs `ratio`."""
+    return rollouts["forward"] + ratio * rollouts["gradient"]
+
+
+def _compare(plant, controller, reference, uncertainty, res, batch, seed, t_final, dt, cost, vertices, methods, out,
+             log):  # fmt: skip
+    """The baselines on the tuner's fixed training batch (the one L-BFGS minimises) with
+    the gradient run's budget in forward-rollout equivalents; writes out/baselines.json
+    and the cost-against-budget and cost-against-wall-time figures."""
     from .. import plotting
 
     objective = make_objective(plant, res.start, reference, uncertainty, t_final, dt, cost)
-    draws = evaluation_draws(uncertainty, plant, seed, batch)
+    draws = batch_lib.shard(training_draws(uncertainty, plant, seed, batch, vertices=vertices))
     ratio = gradient_cost_ratio(objective, res.start, draws)
-    budget = int(len(res.history) * batch * ratio)
+    budget = int(forward_equivalents(res.rollouts(), ratio))
     log(f"  baselines: gradient/forward ratio {ratio:.2f}, budget {budget} forward rollouts each")
     base = baselines(objective, res.start, draws, budget, methods=methods, seed=seed, log=log)
-    scored = [(h["step"], h["eval_cost"]) for h in res.history if "eval_cost" in h]
-    grad_curve, best = [], res.start_eval
-    for step, e in scored:
-        best = min(best, e)
-        grad_curve.append(((step + 1) * batch * ratio, None, best))
-    result = dict(ratio=ratio, budget_rollouts=budget, gradient=dict(best_cost=res.best_eval, curve=grad_curve),
-                  **base)  # fmt: skip
+    # the gradient run's own curve: its best cost so far against what it had spent
+    spent, best, curve = res.start_rollouts, res.start_eval, []
+    for h in res.history:
+        spent += forward_equivalents(h["rollouts"], ratio)
+        if "eval_cost" in h:
+            best = min(best, h["eval_cost"])
+            curve.append((spent, None, best))
+    result = dict(ratio=ratio, budget_rollouts=budget, gradient=dict(best_cost=res.best_eval, curve=curve), **base)
     (pathlib.Path(out) / "baselines.json").write_text(json.dumps(result, indent=1))
-    series = {"adam (gradient)": ([c[0] for c in grad_curve], [c[2] for c in grad_curve])}
-    series.update({m: ([c[0] for c in r["curve"]], [c[2] for c in r["curve"]]) for m, r in base.items()})
+    series = {"gradient (evaluation batch)": ([c[0] for c in curve], [c[2] for c in curve])}
+    series.update({f"{m} (training batch)": ([c[0] for c in r["curve"]], [c[2] for c in r["curve"]])
+                   for m, r in base.items()})  # fmt: skip
     plotting.curves(series, pathlib.Path(out) / "fig_baselines.png", xlabel="forward-rollout equivalents",
-                    ylabel="best cost on the evaluation batch", title="gradient against derivative-free, same cost")
+                    ylabel="best cost so far", title="gradient against derivative-free, same cost and budget")
     wall = {m: ([c[1] for c in r["curve"]], [c[2] for c in r["curve"]]) for m, r in base.items()}
     plotting.curves(wall, pathlib.Path(out) / "fig_baselines_wall.png", xlabel="wall time (s)",
-                    ylabel="best cost on the evaluation batch", title=f"derivative-free baselines (gradient run: "
+                    ylabel="best cost on the training batch", title=f"derivative-free baselines (gradient run: "
                     f"{res.wall_s:.0f} s)")  # fmt: skip
-    return {k: v for k, v in result.items() if k not in ("cma-es", "nelder-mead")} | {
+    return {k: v for k, v in result.items() if k not in base} | {
         m: {kk: vv for kk, vv in r.items() if kk != "curve"} for m, r in base.items()}

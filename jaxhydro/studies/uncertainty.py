@@ -301,6 +301,25 @@ class Uncertainty:
             out[name] = (np.broadcast_to(lo, shape).astype(float), np.broadcast_to(hi, shape).astype(float))
         return out
 
+    def vertices(self, plant, max_vertices: int = 64, seed: int = 0) -> dict[str, np.ndarray]:
+        """Draws at the vertices of `draw_box`: every combination of each parameter at
+        the low or the high end of its support (a per_joint parameter's joints together),
+        2^d samples for d parameters; where that exceeds `max_vertices`, that many
+        distinct vertices chosen at random (`seed`). name -> (V, ...) like `draws`."""
+        box = self.draw_box(plant)
+        d = len(box)
+        if not isinstance(max_vertices, (int, np.integer)) or max_vertices < 1:
+            raise ValueError(f"max_vertices must be an integer >= 1, got {max_vertices!r}")
+        if 2**d <= max_vertices:
+            codes = np.arange(2**d)
+        else:
+            rng = np.random.default_rng(seed)
+            codes = np.unique(rng.integers(0, 2**d, size=4 * max_vertices))
+            codes = rng.permutation(codes)[:max_vertices]
+        bits = (codes[:, None] >> np.arange(d)[None, :]) & 1  # (V, d): 0 low end, 1 high end
+        return {name: np.where(bits[:, i].reshape((-1,) + (1,) * lo.ndim) == 1, hi, lo)
+                for i, (name, (lo, hi)) in enumerate(box.items())}  # fmt: skip
+
     def support(self, plant) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """(lo, hi) per parameter in the plant's units (see `draw_box`)."""
         box = self.draw_box(plant)
