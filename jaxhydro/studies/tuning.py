@@ -45,7 +45,6 @@ from .. import design as design_lib
 from ..ijc import DEFAULT_POLES as IJC_POLES, IJC
 from ..pismc import DEFAULT_DELTA, DEFAULT_GAMMAS, DEFAULT_POLES as PISMC_POLES, PISMC
 from ..rollout import Status
-from . import batch as batch_lib
 from .batch import SampleRollout
 
 
@@ -204,7 +203,7 @@ class Objective(eqx.Module):
 
         per_sample = jax.vmap(one, in_axes=(None, 0))
         n = len(next(iter(draws.values())))
-        if self.mesh is not None and self.mesh.size > 1 and n % self.mesh.size == 0:
+        if self.mesh is not None and self.mesh.size > 1 and n % self.mesh.size == 0 and n >= 8 * self.mesh.size:
             # each device runs its share as its own program: no collective inside the loop (the
             # partitioner's collectives around the margin's eigvalsh deadlocked on 2 CPU devices)
             per_sample = jax.shard_map(per_sample, mesh=self.mesh, in_specs=(P(), P("batch")), out_specs=P("batch"),
@@ -223,7 +222,8 @@ def make_objective(plant, gains, reference, uncertainty, t_final=3.0, dt=1e-3, c
                    devices=None) -> Objective:  # fmt: skip
     """The batch cost `objective(gains, draws) -> (cost, aux)` of `tune`, for gains of the
     kind of `gains` (the start), plants from `uncertainty` around the nominal `plant`; a
-    batch that divides evenly is split over `devices` (default: the local devices)."""
+    batch that divides evenly, 8 or more samples per device, is split over `devices`
+    (default: the local devices)."""
     from .worstcase import _Hashable, _Values
 
     n_steps = int(round(t_final / dt))
@@ -279,7 +279,7 @@ def assess(objective: Objective, gains, draws: dict, chunk: int = 256) -> dict:
         m = len(next(iter(part.values())))
         if m < chunk and k > chunk:
             part = {n: np.concatenate([v, np.repeat(v[-1:], chunk - m, 0)]) for n, v in part.items()}
-        out = jax.device_get(_per_sample(objective, gains, batch_lib.shard(part)))
+        out = jax.device_get(_per_sample(objective, gains, part))
         parts.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[:m], out))
     s = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)
     ok = s["ok"]
@@ -364,7 +364,9 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
     samples each step unless fresh_samples=False). method "lbfgs": optax's L-BFGS
     direction on the fixed batch, its length capped at `max_step` (log-gain units)
     and halved until the batch cost decreases (Armijo; at most `max_backtracks`
-    forward evaluations): no step raises the cost, a chattering cliff included.
+    forward evaluations): no step raises the cost, a chattering cliff included; where
+    no decrease is found the memory is reset and a new fixed batch drawn (a stall is
+    often a kink of the batch's CVaR), and three stalls in a row end the run.
     vertices: every batch (and the evaluation batch) also holds up to this many
     vertices of the support (`Uncertainty.vertices`): the rare corners where a
     plant fails are always seen. init: a gains dict to start from (default: the
@@ -388,11 +390,14 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
     optimizer = optax.chain(optax.clip_by_global_norm(clip), optimizer or optax.adam(0.02)) if method == "adam" else _LBFGS
     gains0 = initial_gains(controller, plant, reference, init, tune_c3)
     objective = make_objective(plant, gains0, reference, uncertainty, t_final, dt, cost)
-    eval_draws = batch_lib.shard(evaluation_draws(uncertainty, plant, seed, eval_batch or batch, vertices))
-    fixed = batch_lib.shard(training_draws(uncertainty, plant, seed, batch, vertices=vertices))
+    eval_draws = evaluation_draws(uncertainty, plant, seed, eval_batch or batch, vertices)
+    fixed = training_draws(uncertainty, plant, seed, batch, vertices=vertices)
 
     def batch_draws(k):
-        return batch_lib.shard(training_draws(uncertainty, plant, seed, batch, k, vertices)) if fresh_samples else fixed
+        if fresh_samples:
+            return training_draws(uncertainty, plant, seed, batch, k, vertices)
+        n = sum(bool(h.get("batch_refreshed")) for h in history)  # L-BFGS: a new fixed batch after each stall
+        return fixed if n == 0 else training_draws(uncertainty, plant, seed, batch, n - 1, vertices)
 
     def score(g):
         return float(forward(objective, g, eval_draws)[0])
@@ -440,9 +445,10 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
                 rejections += 1
                 rec["accepted"] = False
                 rec["reason"] = reason = info["line_search"]
-                warnings.append(f"step {k}: {reason}; L-BFGS memory reset")
-                if rejections >= 2:
-                    warnings.append(f"stopped at step {k}: no decrease along the gradient either (converged, or at "
+                rec["batch_refreshed"] = True  # a stall is often a kink of this batch's CVaR: new plants move it
+                warnings.append(f"step {k}: {reason}; L-BFGS memory reset, a new training batch")
+                if rejections >= 3:
+                    warnings.append(f"stopped at step {k}: no decrease on three batches in a row (converged, or at "
                                     "a chattering cliff where the gradient no longer describes the cost)")  # fmt: skip
                     history.append(rec)
                     if ckpt is not None:
@@ -728,13 +734,14 @@ def _compare(plant, controller, reference, uncertainty, res, batch, seed, t_fina
     from .. import plotting
 
     objective = make_objective(plant, res.start, reference, uncertainty, t_final, dt, cost)
-    draws = batch_lib.shard(training_draws(uncertainty, plant, seed, batch, vertices=vertices))
+    draws = training_draws(uncertainty, plant, seed, batch, vertices=vertices)
     ratio = gradient_cost_ratio(objective, res.start, draws)
     budget = int(forward_equivalents(res.rollouts(), ratio))
     log(f"  baselines: gradient/forward ratio {ratio:.2f}, budget {budget} forward rollouts each")
     base = baselines(objective, res.start, draws, budget, methods=methods, seed=seed, log=log)
     # the gradient run's own curve: its best cost so far against what it had spent
-    spent, best, curve = res.start_rollouts, res.start_eval, []
+    spent, best = res.start_rollouts, res.start_eval
+    curve = [(spent, None, best)]
     for h in res.history:
         spent += forward_equivalents(h["rollouts"], ratio)
         if "eval_cost" in h:
