@@ -234,10 +234,10 @@ def make_objective(plant, gains, reference, uncertainty, t_final=3.0, dt=1e-3, c
                      Mesh(np.array(devices or jax.local_devices()), ("batch",)))  # fmt: skip
 
 
-def _with_vertices(draws, uncertainty, plant, vertices):
+def _with_vertices(draws, uncertainty, plant, vertices, seed=0):
     if not vertices:
         return draws
-    v = uncertainty.vertices(plant, max_vertices=vertices)
+    v = uncertainty.vertices(plant, max_vertices=vertices, seed=seed)
     return {n: np.concatenate([np.asarray(draws[n]), v[n]]) for n in draws}
 
 
@@ -250,13 +250,14 @@ def evaluation_draws(uncertainty, plant, seed, batch, vertices=0):
 
 def training_draws(uncertainty, plant, seed, batch, step=None, vertices=0):
     """The plants of one tuning step: the fixed training batch (step None) or step's fresh
-    one, `batch` random plants each, then up to `vertices` vertices of the support."""
+    one, `batch` random plants each, then up to `vertices` vertices of the support (where
+    the box has more, a fresh batch takes its own random subset of them)."""
     key = jax.random.PRNGKey(seed)
     if step is None:
         d = uncertainty.draws(jax.random.fold_in(key, 2), np.arange(batch), plant)
     else:
         d = uncertainty.draws(jax.random.fold_in(key, 3), np.arange(step * batch, (step + 1) * batch), plant)
-    return _with_vertices(d, uncertainty, plant, vertices)
+    return _with_vertices(d, uncertainty, plant, vertices, seed=0 if step is None else step + 1)
 
 
 @eqx.filter_jit
@@ -354,7 +355,7 @@ def _size(draws) -> int:
 
 def tune(plant, controller: str, reference, uncertainty, *, method="adam", optimizer=None, steps=200, batch=64,
          fresh_samples=True, seed=0, t_final=3.0, dt=1e-3, init: dict | None = None, tune_c3=False,
-         cost: Cost | None = None, vertices=0, clip=1.0, max_step=0.5, max_backtracks=8, eval_every=10,
+         cost: Cost | None = None, vertices=0, eval_vertices=None, clip=1.0, max_step=0.5, max_backtracks=8, eval_every=10,
          eval_batch=None, check_every=25, jump_factor=5.0, max_rejections=10, checkpoint_every=10, out=None,
          resume=False, progress=True, log=print) -> TuneResult:  # fmt: skip
     """Tune `controller` ('pismc' or 'ijc') on `plant` (the nominal) against `uncertainty`.
@@ -367,9 +368,10 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
     forward evaluations): no step raises the cost, a chattering cliff included; where
     no decrease is found the memory is reset and a new fixed batch drawn (a stall is
     often a kink of the batch's CVaR), and three stalls in a row end the run.
-    vertices: every batch (and the evaluation batch) also holds up to this many
-    vertices of the support (`Uncertainty.vertices`): the rare corners where a
-    plant fails are always seen. init: a gains dict to start from (default: the
+    vertices: every batch also holds up to this many vertices of the support
+    (`Uncertainty.vertices`; a fresh batch its own subset where the box has more): the
+    rare corners where a plant fails are seen. The evaluation batch holds
+    `eval_vertices` (default: 64 where vertices > 0, else none). init: a gains dict to start from (default: the
     controller's defaults). Each history record counts the sample rollouts spent
     (`rollouts`: "gradient" through value-and-gradient, "forward" cost only).
     Returns a `TuneResult`; with `out`, writes out/checkpoint.pkl and
@@ -377,6 +379,7 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
     """
     for name, v, lo in (("steps", steps, 1), ("batch", batch, 1), ("eval_every", eval_every, 1),
                         ("checkpoint_every", checkpoint_every, 1), ("vertices", vertices, 0),
+                        ("eval_vertices", 64 if eval_vertices is None else eval_vertices, 0),
                         ("max_backtracks", max_backtracks, 1)):  # fmt: skip
         if not isinstance(v, (int, np.integer)) or v < lo:
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
@@ -390,7 +393,8 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
     optimizer = optax.chain(optax.clip_by_global_norm(clip), optimizer or optax.adam(0.02)) if method == "adam" else _LBFGS
     gains0 = initial_gains(controller, plant, reference, init, tune_c3)
     objective = make_objective(plant, gains0, reference, uncertainty, t_final, dt, cost)
-    eval_draws = evaluation_draws(uncertainty, plant, seed, eval_batch or batch, vertices)
+    eval_vertices = (64 if vertices else 0) if eval_vertices is None else eval_vertices
+    eval_draws = evaluation_draws(uncertainty, plant, seed, eval_batch or batch, eval_vertices)
     fixed = training_draws(uncertainty, plant, seed, batch, vertices=vertices)
 
     def batch_draws(k):
