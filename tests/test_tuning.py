@@ -105,6 +105,10 @@ def test_the_cost_gradient_matches_central_differences_on_every_tunable_paramete
     fd = np.array([(cost(flat.at[i].add(h)) - cost(flat.at[i].add(-h))) / (2 * h) for i in range(flat.size)])
     assert np.all(np.abs(g) > 0)
     np.testing.assert_allclose(g, fd, rtol=1e-4)
+    # the held-out assessment, one sample at a time, reduces to the same batch cost
+    a = tuning.assess(obj, g0, draws, chunk=1)
+    assert a["n_samples"] == 2 and a["n_failed"] == 0
+    assert a["cost"] == pytest.approx(cost(flat), rel=1e-12)
 
 
 def test_lbfgs_never_raises_the_batch_cost_and_counts_what_it_spends(plant0):

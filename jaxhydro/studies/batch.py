@@ -113,3 +113,18 @@ def shard(values: dict, devices=None) -> dict:
     if len(devices) == 1 or k % len(devices):
         return values
     return jax.device_put(values, NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch")))
+
+
+def in_chunks(fn, draws: dict, chunk: int):
+    """fn(part) over `draws` (name -> (K, ...)) `chunk` samples at a time (one compiled
+    shape: the last part padded with its last sample); the K results concatenated as
+    NumPy arrays (fn returns a pytree of (chunk, ...) arrays)."""
+    k = len(next(iter(draws.values())))
+    parts = []
+    for lo in range(0, k, chunk):
+        part = {n: np.asarray(v[lo: lo + chunk]) for n, v in draws.items()}
+        m = len(next(iter(part.values())))
+        if m < chunk:
+            part = {n: np.concatenate([v, np.repeat(v[-1:], chunk - m, 0)]) for n, v in part.items()}
+        parts.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[:m], jax.device_get(fn(part))))
+    return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)

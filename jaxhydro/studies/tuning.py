@@ -45,6 +45,7 @@ from .. import design as design_lib
 from ..ijc import DEFAULT_POLES as IJC_POLES, IJC
 from ..pismc import DEFAULT_DELTA, DEFAULT_GAMMAS, DEFAULT_POLES as PISMC_POLES, PISMC
 from ..rollout import Status
+from . import batch as batch_lib
 from .batch import SampleRollout
 
 
@@ -204,8 +205,8 @@ class Objective(eqx.Module):
         per_sample = jax.vmap(one, in_axes=(None, 0))
         n = len(next(iter(draws.values())))
         if self.mesh is not None and self.mesh.size > 1 and n % self.mesh.size == 0 and n >= 8 * self.mesh.size:
-            # each device runs its share as its own program: no collective inside the loop (the
-            # partitioner's collectives around the margin's eigvalsh deadlocked on 2 CPU devices)
+            # each device runs its share as its own program (XLA's automatic partitioning of this
+            # program hung on 2 CPU devices with eigvalsh in the margin, and doubled its compile)
             per_sample = jax.shard_map(per_sample, mesh=self.mesh, in_specs=(P(), P("batch")), out_specs=P("batch"),
                                        check_vma=False)
         return per_sample(ro, draws)
@@ -274,15 +275,7 @@ def assess(objective: Objective, gains, draws: dict, chunk: int = 256) -> dict:
     from .montecarlo import FAILURES, _stats
 
     k = len(next(iter(draws.values())))
-    parts = []
-    for lo in range(0, k, chunk):
-        part = {n: np.asarray(v[lo: lo + chunk]) for n, v in draws.items()}
-        m = len(next(iter(part.values())))
-        if m < chunk and k > chunk:
-            part = {n: np.concatenate([v, np.repeat(v[-1:], chunk - m, 0)]) for n, v in part.items()}
-        out = jax.device_get(_per_sample(objective, gains, part))
-        parts.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[:m], out))
-    s = jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)
+    s = batch_lib.in_chunks(lambda part: _per_sample(objective, gains, part), draws, min(chunk, k))
     ok = s["ok"]
     return dict(
         n_samples=k, cost=float(objective.cost.reduce_batch(jnp.asarray(s["cost"]))),

@@ -28,6 +28,7 @@ import numpy as np
 import optax
 
 from ..rollout import Status
+from . import batch as batch_lib
 from .batch import SampleRollout
 
 OBJECTIVES = ("max", "rms")  # index 0 and 1 of errors_and_gradients' outputs
@@ -150,15 +151,7 @@ def _evaluate_in_batches(rollout, uncertainty, draws, objective, batch):
     """`_evaluate` over `draws` (K samples) `batch` at a time (one compiled shape; the last
     batch padded with its last sample). Returns (errs, ok, grads) for the K samples."""
     k = len(next(iter(draws.values())))
-    batch = batch or k
-    parts = []
-    for lo in range(0, k, batch):
-        part = {n: np.asarray(v[lo: lo + batch]) for n, v in draws.items()}
-        m = len(next(iter(part.values())))
-        if m < batch:
-            part = {n: np.concatenate([v, np.repeat(v[-1:], batch - m, 0)]) for n, v in part.items()}
-        parts.append(jax.tree_util.tree_map(lambda a: a[:m], _evaluate(rollout, uncertainty, part, objective)))
-    return jax.tree_util.tree_map(lambda *a: np.concatenate(a), *parts)
+    return batch_lib.in_chunks(lambda part: _evaluate(rollout, uncertainty, part, objective), draws, batch or k)
 
 
 def sensitivity(rollout: SampleRollout, uncertainty, draws: dict, batch: int | None = None) -> list[dict]:
