@@ -70,3 +70,26 @@ def test_gains_file_for_a_controller_not_run(tmp_path, capsys):
     assert cli.main(["montecarlo", "--controllers", "pismc", "--gains", str(g), "--out", str(tmp_path / "o")]) == 2
     assert "--gains given for ['ijc']" in capsys.readouterr().err
     assert gains.load(g)["controller"] == "ijc"  # the file itself is valid: the refusal is about the pairing
+
+
+@pytest.mark.parametrize(
+    "args, match",
+    [
+        (["--steps", "0"], "--steps must be >= 1"),
+        (["--batch", "0"], "--batch must be >= 1"),
+        (["--learning-rate", "0"], "--learning-rate must be > 0"),
+        (["--alpha", "1.5"], "alpha must be in (0, 1]"),
+        (["--vertices", "-1"], "--vertices must be >= 0"),
+        (["--max-step", "0"], "--max-step must be > 0"),
+        (["--controller", "pid"], "--controller must be one of"),
+        (["--gains", "IJC"], "--gains is for 'ijc', not --controller 'pismc'"),
+        (["--gains", "RHP"], "poles must be real and negative (rad/s)"),
+    ],
+)
+def test_tune_bad_input_is_named_before_anything_compiles(args, match, capsys, tmp_path):
+    (tmp_path / "IJC").write_text('{"controller": "ijc", "poles": [-70, -87.5, -105]}')
+    (tmp_path / "RHP").write_text('{"controller": "pismc", "poles": [-80, -100, 5]}')
+    args = [str(tmp_path / a) if a in ("IJC", "RHP") else a for a in args]
+    assert cli.main(["tune", "--out", str(tmp_path / "t"), "--quiet"] + args) == 2
+    assert match in capsys.readouterr().err
+    assert not (tmp_path / "t").exists()

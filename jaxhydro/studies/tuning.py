@@ -608,6 +608,7 @@ def run(plant, controller, reference, uncertainty, out, *, steps=200, batch=64, 
     from .. import plotting
     from . import montecarlo
 
+    initial_gains(controller, plant, reference, init)  # a bad gains file is refused before anything is written
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     optimizer = optax.adam(learning_rate) if method == "adam" else None
