@@ -87,7 +87,9 @@ def _tune(args) -> int:
         if not args.learning_rate > 0:
             raise ValueError(f"--learning-rate must be > 0, got {args.learning_rate}")
         ref = CycloidalReference(**PAPER_MOTION)
-        cost = tuning.Cost(reduce=args.reduce, alpha=args.alpha)
+        if not 0 <= args.smoothing < 1:
+            raise ValueError(f"--smoothing must be in [0, 1), got {args.smoothing}")
+        cost = tuning.Cost(reduce=args.reduce, alpha=args.alpha, smoothing=args.smoothing)
         report = tuning.run(default_plant(), args.controller, ref, unc, args.out, steps=args.steps, batch=args.batch,
                             holdout=args.holdout, seed=args.seed, learning_rate=args.learning_rate,
                             t_final=args.t_final, init=init, resume=args.resume, progress=not args.quiet,
@@ -218,6 +220,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--method", default="adam", choices=["adam", "lbfgs"],
                    help="adam (fresh plants each step unless --fixed-batch) or lbfgs (optax's L-BFGS direction on a "
                    "fixed batch, a backtracking line search on the cost: no step raises it) (default: %(default)s)")
+    t.add_argument("--smoothing", type=float, default=0.0,
+                   help="smooth CVaR's kinks over this fraction of its value (Rockafellar-Uryasev with a softplus "
+                   "hinge; 0: the exact mean of the worst alpha; the reports always use the exact one) "
+                   "(default: %(default)s)")
     t.add_argument("--fixed-batch", action="store_true", help="one fixed batch instead of fresh plants each step")
     t.add_argument("--vertices", type=int, default=0,
                    help="add up to this many vertices of the uncertainty box to every batch, so the rare corners "

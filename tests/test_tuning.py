@@ -125,3 +125,22 @@ def test_lbfgs_never_raises_the_batch_cost_and_counts_what_it_spends(plant0):
     assert res.best_eval <= res.start_eval
     with pytest.raises(ValueError, match="method must be one of"):
         tuning.tune(plant0, "pismc", REF, unc, method="sgd", steps=1, **KW)
+
+
+def test_smoothed_cvar_bounds_the_exact_one_and_has_a_weighted_mean_gradient():
+    """Cost(smoothing=s): Rockafellar-Uryasev with a softplus hinge over tau = s x CVaR (tau
+    held fixed in the gradient): an upper bound of the exact CVaR within tau log 2 K / k,
+    its gradient a weighted mean (weights >= 0, sum 1) equal to central differences of
+    the smoothed CVaR at that tau."""
+    c = jnp.asarray(np.random.default_rng(0).exponential(size=96))
+    exact = float(tuning.Cost().reduce_batch(c))
+    assert exact == pytest.approx(float(jnp.mean(jnp.sort(c)[-10:])), rel=1e-15)  # the worst 10 %
+    for s in (0.1, 0.01, 0.001):
+        v, g = jax.value_and_grad(tuning.Cost(smoothing=s).reduce_batch)(c)
+        assert exact <= float(v) <= exact * (1 + s * np.log(2) * 96 / 10)
+        assert np.all(g >= 0) and float(jnp.sum(g)) == pytest.approx(1.0, rel=1e-9)
+        f = lambda x: tuning._smooth_cvar(x, 10, s * exact + 1e-12)
+        assert float(f(c)) == pytest.approx(float(v), rel=1e-12)
+        for i in (int(jnp.argmax(c)), int(jnp.argsort(c)[-10]), int(jnp.argmin(c))):
+            e = jnp.zeros_like(c).at[i].set(1e-6)
+            np.testing.assert_allclose(g[i], (f(c + e) - f(c - e)) / 2e-6, rtol=1e-5, atol=1e-9)

@@ -11,7 +11,8 @@
   cap, and (PISMC) the sampled-loop margin of docs/model.md 8 above `margin_cap`
   (computed on the reference, `design.sampled_loop_margin`: the loop chatters
   past about 2.2). A failed sample costs `failure_cost`. The batch is reduced
-  by the mean or by CVaR (the mean of the worst `alpha` fraction).
+  by the mean or by CVaR (the mean of the worst `alpha` fraction; `smoothing`
+  rounds its kinks, which stall a line search).
 * `tune`: adam (any optax optimizer) on that cost, gradient clipping, fresh
   plant samples every step or a fixed batch. A step whose cost or gradient is
   not finite, whose gradient norm explodes against its recent history, or whose
@@ -22,7 +23,14 @@
   worse than its start on that batch. A directional finite difference every
   `check_every` steps tells whether the gradient still describes the cost
   (it does not past the chattering boundary: the loop is chaotic there).
-  Checkpoints every `checkpoint_every` steps; `resume=True` continues.
+  Checkpoints every `checkpoint_every` steps; `resume=True` continues. Or
+  method "lbfgs": optax's L-BFGS direction on a fixed batch with a backtracking
+  line search on forward costs (no step raises the batch cost). Batches can
+  hold the vertices of the uncertainty box (`vertices`), where rare failures live.
+* `assess` / `evaluate` / `verdict`: gains scored by the exact cost on held-out
+  plants and under `unseen_conditions` (faster, heavier, weaker), against the start.
+* `baselines`: CMA-ES and Nelder-Mead on the same cost and budget, counted in
+  forward-rollout equivalents (`forward_equivalents`).
 """
 
 from __future__ import annotations
@@ -138,6 +146,7 @@ class Cost(eqx.Module):
     failure_cost: jax.Array = eqx.field(default=1e4, converter=_f)  # a failed sample (no gradient)
     reduce: str = eqx.field(default="cvar", static=True)  # "mean" or "cvar"
     alpha: float = eqx.field(default=0.1, static=True)  # CVaR level: the mean of the worst alpha fraction
+    smoothing: float = eqx.field(default=0.0, static=True)  # CVaR's kinks smoothed over this fraction of it
 
     def __check_init__(self):
         if self.reduce not in ("mean", "cvar"):
@@ -164,7 +173,30 @@ class Cost(eqx.Module):
         if self.reduce == "mean":
             return jnp.mean(costs)
         k = max(1, int(np.ceil(self.alpha * costs.shape[0])))
-        return jnp.mean(jnp.sort(costs)[-k:])
+        exact = jnp.mean(jnp.sort(costs)[-k:])
+        if not self.smoothing:
+            return exact
+        # tau follows the batch's own CVaR but is held fixed in the gradient (differentiated, its
+        # kinks through the exact CVaR stalled the L-BFGS line search after 25 steps)
+        return _smooth_cvar(costs, k, self.smoothing * jax.lax.stop_gradient(jnp.abs(exact)) + 1e-12)
+
+
+def _smooth_cvar(costs, k, tau):
+    """min_t t + sum_i tau softplus((c_i - t) / tau) / k (Rockafellar-Uryasev with the hinge
+    smoothed over tau: the mean of the worst k as tau -> 0, smooth in the costs). t* solves
+    sum_i sigmoid((c_i - t) / tau) = k (bisection, not differentiated: at t* the value's
+    derivative in t is zero, so its gradient is sum_i sigmoid((c_i - t*) / tau) / k dc_i)."""
+    c = jax.lax.stop_gradient(costs)
+
+    def bisect(_, lohi):
+        lo, hi = lohi
+        mid = 0.5 * (lo + hi)
+        above = jnp.sum(jax.nn.sigmoid((c - mid) / tau)) > k  # t too low
+        return jnp.where(above, mid, lo), jnp.where(above, hi, mid)
+
+    lo, hi = jax.lax.fori_loop(0, 100, bisect, (jnp.min(c) - 50 * tau, jnp.max(c) + 50 * tau))
+    t = 0.5 * (lo + hi)
+    return t + jnp.sum(tau * jax.nn.softplus((costs - t) / tau)) / k
 
 
 class Objective(eqx.Module):
@@ -573,6 +605,7 @@ def evaluate(plant, reference, uncertainty, candidates: dict, n_samples=512, see
     default). Returns {"held_out": {name: assessment}, "unseen": {condition:
     {"description", name: assessment}}}."""
     conditions = unseen_conditions(reference, uncertainty) if conditions is None else conditions
+    cost = dataclasses.replace(cost if cost is not None else Cost(), smoothing=0.0)  # scored by the exact CVaR
     g0 = next(iter(candidates.values()))
     out = {}
     for cond, (desc, ref, unc) in [("held_out", ("the tuning box", reference, uncertainty))] + list(conditions.items()):
