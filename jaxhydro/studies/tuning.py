@@ -130,6 +130,11 @@ def _f(x):
     return jnp.asarray(x, dtype=float)
 
 
+def _size(draws) -> int:
+    """Samples in a batch of draws (name -> (K, ...))."""
+    return len(next(iter(draws.values())))
+
+
 class Cost(eqx.Module):
     """Weights and caps of the per-sample cost (dimensionless terms, summed). The weights
     are traced leaves: changing them does not recompile."""
@@ -235,7 +240,7 @@ class Objective(eqx.Module):
                         pressure=jnp.max(s.peak_load_pressure / plant.actuators.Ps))  # fmt: skip
 
         per_sample = jax.vmap(one, in_axes=(None, 0))
-        n = len(next(iter(draws.values())))
+        n = _size(draws)
         if self.mesh is not None and self.mesh.size > 1 and n % self.mesh.size == 0 and n >= 8 * self.mesh.size:
             # each device runs its share as its own program (XLA's automatic partitioning of this
             # program hung on 2 CPU devices with eigvalsh in the margin, and doubled its compile)
@@ -306,7 +311,7 @@ def assess(objective: Objective, gains, draws: dict, chunk: int = 256) -> dict:
     (one compiled shape, the last chunk padded)."""
     from .montecarlo import FAILURES, _stats
 
-    k = len(next(iter(draws.values())))
+    k = _size(draws)
     s = batch_lib.in_chunks(lambda part: _per_sample(objective, gains, part), draws, min(chunk, k))
     ok = s["ok"]
     return dict(
@@ -374,10 +379,6 @@ _lbfgs_update = jax.jit(_LBFGS.update)
 METHODS = ("adam", "lbfgs")
 
 
-def _size(draws) -> int:
-    return len(next(iter(draws.values())))
-
-
 def tune(plant, controller: str, reference, uncertainty, *, method="adam", optimizer=None, steps=200, batch=64,
          fresh_samples=True, seed=0, t_final=3.0, dt=1e-3, init: dict | None = None, tune_c3=False,
          cost: Cost | None = None, vertices=0, eval_vertices=None, clip=1.0, max_step=0.5, max_backtracks=8, eval_every=10,
@@ -402,9 +403,10 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
     Returns a `TuneResult`; with `out`, writes out/checkpoint.pkl and
     out/history.json every `checkpoint_every` steps.
     """
+    eval_vertices = (64 if vertices else 0) if eval_vertices is None else eval_vertices
     for name, v, lo in (("steps", steps, 1), ("batch", batch, 1), ("eval_every", eval_every, 1),
                         ("checkpoint_every", checkpoint_every, 1), ("vertices", vertices, 0),
-                        ("eval_vertices", 64 if eval_vertices is None else eval_vertices, 0),
+                        ("eval_vertices", eval_vertices, 0),
                         ("max_backtracks", max_backtracks, 1)):  # fmt: skip
         if not isinstance(v, (int, np.integer)) or v < lo:
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
@@ -418,7 +420,6 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
     optimizer = optax.chain(optax.clip_by_global_norm(clip), optimizer or optax.adam(0.02)) if method == "adam" else _LBFGS
     gains0 = initial_gains(controller, plant, reference, init, tune_c3)
     objective = make_objective(plant, gains0, reference, uncertainty, t_final, dt, cost)
-    eval_vertices = (64 if vertices else 0) if eval_vertices is None else eval_vertices
     eval_draws = evaluation_draws(uncertainty, plant, seed, eval_batch or batch, eval_vertices)
     fixed = training_draws(uncertainty, plant, seed, batch, vertices=vertices)
 
@@ -430,6 +431,10 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
 
     def score(g):
         return float(forward(objective, g, eval_draws)[0])
+
+    def checkpoint(n_done):
+        if ckpt is not None:
+            _save(ckpt, (gains, opt_state, history, best, best_eval, start_eval, lr_scale, n_done, warnings))
 
     ckpt = pathlib.Path(out) / "checkpoint.pkl" if out is not None else None
     start = time.perf_counter()
@@ -448,6 +453,7 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
     rejections = 0
     last_good = (gains, opt_state)
     for k in bar:
+        stop = False
         draws = batch_draws(k)
         (value, aux), grad = value_and_grad(objective, gains, draws)
         value, gnorm = float(value), _norm(grad)
@@ -479,10 +485,7 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
                 if rejections >= 3:
                     warnings.append(f"stopped at step {k}: no decrease on three batches in a row (converged, or at "
                                     "a chattering cliff where the gradient no longer describes the cost)")  # fmt: skip
-                    history.append(rec)
-                    if ckpt is not None:
-                        _save(ckpt, (gains, opt_state, history, best, best_eval, start_eval, lr_scale, k + 1, warnings))
-                    break
+                    stop = True
             else:
                 rejections, gains = 0, new
         elif reason is None:
@@ -505,10 +508,11 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
             warnings.append(f"step {k}: rejected ({reason}); back to the last accepted gains, step size x{lr_scale:g}")
             if rejections >= max_rejections:
                 warnings.append(f"stopped after {rejections} rejected steps in a row")
-                history.append(rec)
-                if ckpt is not None:
-                    _save(ckpt, (gains, opt_state, history, best, best_eval, start_eval, lr_scale, k + 1, warnings))
-                break
+                stop = True
+        if stop:  # scored after the loop
+            history.append(rec)
+            checkpoint(k + 1)
+            break
         if (k + 1) % eval_every == 0 or k + 1 == steps:
             e = score(gains)
             spent["forward"] += _size(eval_draws)
@@ -517,10 +521,10 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
                 best, best_eval = gains, e
         history.append(rec)
         bar.set_postfix(cost=f"{value:.4g}", best=f"{best_eval:.4g}")
-        if ckpt is not None and ((k + 1) % checkpoint_every == 0 or k + 1 == steps):
-            _save(ckpt, (gains, opt_state, history, best, best_eval, start_eval, lr_scale, k + 1, warnings))
+        if (k + 1) % checkpoint_every == 0 or k + 1 == steps:
+            checkpoint(k + 1)
     bar.close()
-    if history and "eval_cost" not in history[-1] and history[-1]["step"] >= 0:  # stopped early: score the last
+    if history and "eval_cost" not in history[-1]:  # stopped early: score the last
         e = score(gains)
         history[-1]["eval_cost"] = e
         history[-1]["rollouts"]["forward"] += _size(eval_draws)
@@ -664,9 +668,10 @@ def run(plant, controller, reference, uncertainty, out, *, steps=200, batch=64, 
         for m, r in report["baselines"].items():
             if isinstance(r, dict) and "gains" in r:
                 candidates[m] = initial_gains(controller, plant, reference, r["gains"])
-    log(f"  held-out evaluation: {holdout} plants and {len(unseen_conditions(reference, uncertainty))} unseen "
-        f"conditions, {', '.join(candidates)}")  # fmt: skip
-    ev = evaluate(plant, reference, uncertainty, candidates, holdout, seed + 10_000, t_final, dt, kw.get("cost"))
+    conditions = unseen_conditions(reference, uncertainty)
+    log(f"  held-out evaluation: {holdout} plants and {len(conditions)} unseen conditions, {', '.join(candidates)}")
+    ev = evaluate(plant, reference, uncertainty, candidates, holdout, seed + 10_000, t_final, dt, kw.get("cost"),
+                  conditions)  # fmt: skip
     report.update(held_out=dict(n_samples=holdout, seed=seed + 10_000, **ev["held_out"]), unseen=ev["unseen"],
                   verdict=verdict(ev))  # fmt: skip
     (out / "report.json").write_text(json.dumps(report, indent=1))
@@ -711,7 +716,7 @@ def baselines(objective: Objective, gains0, draws, budget_rollouts: int, *, meth
 
     flat0, unravel = ravel_pytree(gains0)
     fwd = lambda g, d: forward(objective, g, d)
-    k = len(next(iter(draws.values())))
+    k = _size(draws)
     n_evals = max(1, budget_rollouts // k)
     out = {}
     for method in methods:
