@@ -165,7 +165,7 @@ def materialize(values):
     An optimization barrier would say the same, but XLA's CPU pipeline removes
     barriers before fusion.
     """
-    stacked = jnp.stack(values, axis=-1)
+    stacked = jnp.stack(values)
     eye = jnp.eye(len(values), dtype=stacked.dtype)
-    out = stacked @ eye
-    return tuple(out[..., i] for i in range(len(values)))
+    out = eye @ stacked
+    return tuple(out[i] for i in range(len(values)))

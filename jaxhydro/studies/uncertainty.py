@@ -23,6 +23,7 @@ does not simulate it).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import pathlib
@@ -45,6 +46,14 @@ def _number(dist, field, v) -> float:
     if not math.isfinite(f):
         raise ValueError(f"{dist}: {field} must be finite, got {v!r}")
     return f
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _draw_all(key, idx, specs):
+    """Draws of samples idx (K,) for each (distribution, shape, parameter id) of specs: one
+    compiled program per set of distributions (eager, each draw costs a dispatch per op)."""
+    fold = lambda i, pid: jax.random.fold_in(jax.random.fold_in(key, i), pid)
+    return tuple(jax.vmap(lambda i: d.draw(fold(i, pid), shape))(idx) for d, shape, pid in specs)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -235,14 +244,11 @@ class Uncertainty:
         per_joint parameters, (K,) for the others (a factor where relative)."""
         parameters.check_plant(plant, self.names)
         idx = jnp.asarray(np.asarray(indices, dtype=np.uint32))
-        out = {}
-        for name, d in self.dists.items():
-            nom = np.asarray(parameters.nominal(plant, name), dtype=float)
-            shape = nom.shape if d.per_joint else ()
-            pid = zlib.crc32(name.encode()) & 0x7FFFFFFF
-            draws = jax.vmap(lambda i: d.draw(jax.random.fold_in(jax.random.fold_in(key, i), pid), shape))(idx)
-            out[name] = np.asarray(draws, dtype=float)
-        return out
+        specs = tuple(
+            (d, np.shape(parameters.nominal(plant, name)) if d.per_joint else (), zlib.crc32(name.encode()) & 0x7FFFFFFF)
+            for name, d in self.dists.items()
+        )
+        return {name: np.asarray(v, dtype=float) for name, v in zip(self.dists, _draw_all(key, idx, specs))}
 
     def values(self, draws: dict, plant) -> dict:
         """Parameter values in the plant's units from the draws (traceable): (..., N) for
