@@ -20,6 +20,8 @@ form the rollout integrates with the plant. A new controller is one subclass.
 from __future__ import annotations
 
 import abc
+import functools
+import operator
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -119,6 +121,15 @@ def place_poles(a_r, b_r, poles) -> Float[Array, "n 3n"]:
     return jnp.linalg.solve(b_r, a_des - a_r)
 
 
+def matvec(m: Float[Array, "k n"], v: Float[Array, " n"]) -> Float[Array, " k"]:
+    """m @ v written out as k sums of n products: for the controllers' small matrices
+    (N x 3N), elementwise work that XLA fuses with its neighbours (under vmap, (B,)
+    arrays) rather than a matrix-product call per product and control period."""
+    k, n = m.shape
+    rows, vs = [[m[i, j] for j in range(n)] for i in range(k)], [v[j] for j in range(n)]
+    return jnp.stack([functools.reduce(operator.add, (a * b for a, b in zip(row, vs))) for row in rows])
+
+
 def feedforward(b_inv, a_r, xd, jd) -> Float[Array, " n"]:
     """Omega = B_r^-1 (thm_d''' - A_r Xd), the exact solution of (29)."""
-    return b_inv @ (jd - a_r @ xd)
+    return matvec(b_inv, jd - matvec(a_r, xd))

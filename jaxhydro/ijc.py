@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from . import _checks
-from .controller import AbstractController, ControlInfo, feedforward, place_poles, validate_poles
+from .controller import AbstractController, ControlInfo, feedforward, matvec, place_poles, validate_poles
 from .nominal import nominal_input_rows
 
 DEFAULT_POLES = (-70.0, -87.5, -105.0)  # rad/s, every joint (docs/model.md 6)
@@ -45,7 +45,7 @@ class IJC(AbstractController):
 
     def law(self, x, xd, jd, xi):
         omega = feedforward(jnp.diag(1.0 / jnp.diag(self.b_r)), self.a_r, xd, jd)
-        u = self.k @ (x - xd) + omega
+        u = matvec(self.k, x - xd) + omega
         return u, ControlInfo(sigma=jnp.zeros_like(omega), rho=jnp.zeros((), dtype=x.dtype))
 
 

@@ -17,7 +17,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import _checks
-from .controller import AbstractController, ControlInfo, feedforward, place_poles, validate_poles
+from .controller import AbstractController, ControlInfo, feedforward, matvec, place_poles, validate_poles
 from .nominal import chain, nominal_input_rows
 from .switching import AbstractSwitching, make_switching, safe_norm
 
@@ -104,18 +104,18 @@ class PISMC(AbstractController):
         return feedforward(self.b_bar_inv, self.a_bar_r, xd, jd)
 
     def integrand(self, x, xd):
-        return self.integral_gain @ (x - xd)
+        return matvec(self.integral_gain, x - xd)
 
     def sigma(self, x, xd, eta):
-        return self.c @ (x - xd) - eta
+        return matvec(self.c, x - xd) - eta
 
     def law(self, x, xd, jd, xi):
         z = x - xd
         omega = self.omega(xd, jd)
-        sigma = self.c @ z - xi
+        sigma = matvec(self.c, z) - xi
         g1, g2, g3 = self.gammas
         rho = g1 * safe_norm(z) + g2 * safe_norm(xd) + g3 * safe_norm(omega)
-        u = -self.cb_inv @ (rho * self.switching(sigma)) + omega
+        u = omega - matvec(self.cb_inv, rho * self.switching(sigma))
         return u, ControlInfo(sigma=sigma, rho=rho)
 
     def sigma_rate(self, x, xdot, xd, xd_dot):
