@@ -32,7 +32,7 @@ def parse(argv):
     p.add_argument("--grad-batch", type=int, default=64, help="batch of the gradient benchmark (default: %(default)s)")
     p.add_argument("--roofline-batch", type=int, default=4096, help="batch whose throughput the roofline uses (default: %(default)s)")
     p.add_argument("--mc-samples", default="2048,10000,20000", help="Monte Carlo study sizes (default: %(default)s)")
-    p.add_argument("--mc-chunk", type=int, default=1024, help="Monte Carlo chunk (default: %(default)s)")
+    p.add_argument("--mc-chunk", type=int, default=2048, help="Monte Carlo chunk (default: %(default)s)")
     p.add_argument("--repeats", type=int, default=3, help="timed repeats after warm-up (default: %(default)s)")
     p.add_argument("--budget", type=float, default=60.0, help="seconds of repeats per case before stopping early")
     p.add_argument("--fresh", action="store_true", help="discard earlier results instead of resuming")
