@@ -53,6 +53,7 @@ def _montecarlo(args) -> int:
             plant, controllers, reference, unc, args.samples, out=args.out, seed=args.seed, chunk=args.chunk,
             resume=args.resume, t_final=args.t_final, dt=args.dt, envelope_every=args.envelope_every,
             gradient_for=grad_for, starts=args.worst_case_starts, steps=args.worst_case_steps,
+            vertices=args.worst_case_vertices,
             learning_rate=args.learning_rate, sensitivity_batch=args.sensitivity_batch, progress=not args.quiet,
         )  # fmt: skip
     except (ValueError, TypeError) as exc:
@@ -189,7 +190,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="controllers to study by gradient (worst case, sensitivity), comma-separated, or 'none' "
                    "(default: %(default)s)")  # fmt: skip
     m.add_argument("--worst-case-starts", type=int, default=4,
-                   help="gradient ascent starts from this many worst samples; 0 skips it (default: %(default)s)")
+                   help="gradient ascent starts: the worst this many of the worst samples and the box's vertices; "
+                   "0 skips it (default: %(default)s)")
+    m.add_argument("--worst-case-vertices", type=int, default=64,
+                   help="vertices of the uncertainty box scored as candidate starts (all 2^d where that is no more, "
+                   "else this many at random); 0: start from samples only (default: %(default)s)")
     m.add_argument("--worst-case-steps", type=int, default=20, help="ascent steps per start (default: %(default)s)")
     m.add_argument("--learning-rate", type=float, default=0.05,
                    help="adam step, as a fraction of each parameter's box (default: %(default)s)")

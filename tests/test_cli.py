@@ -56,6 +56,9 @@ def test_bench_help_reaches_the_suite_and_outside_a_clone_says_how(capsys, monke
         (["--uncertainty", "no_such_file.json"], "does not exist"),
         (["--gains", "no_such_gains.json"], "does not exist"),
         (["--chunk", "100000000"], "chunk=100000000 needs about"),
+        (["--worst-case-steps", "0"], "steps must be an integer >= 1"),
+        (["--worst-case-vertices", "-1"], "vertices must be an integer >= 0"),
+        (["--learning-rate", "0"], "learning_rate must be > 0"),
     ],
 )
 def test_montecarlo_bad_input_is_named(args, match, capsys, tmp_path):

@@ -16,7 +16,7 @@ import pytest
 
 import jaxhydro as jh
 from jaxhydro.reproduce import PAPER_MOTION
-from jaxhydro.studies import Normal, Uncertainty, Uniform, gains, monte_carlo, montecarlo, worstcase
+from jaxhydro.studies import Normal, Uncertainty, Uniform, gains, monte_carlo, montecarlo, robustness, worstcase
 
 T_SHORT = 0.2
 REF = jh.CycloidalReference(**PAPER_MOTION)
@@ -202,3 +202,17 @@ def test_sensitivity_matches_central_differences_and_ascent_never_loses(plant0, 
     box = unc.draw_box(plant0)
     for n, (lo, hi) in box.items():
         assert np.all((wc["draws"][n] >= lo - 1e-12) & (wc["draws"][n] <= hi + 1e-12))
+
+
+def test_worst_case_starts_from_the_worst_of_samples_and_vertices(plant0, pismc):
+    """The study's worst case scores the worst samples and the box's vertices, ascends from
+    the worst of them, never ends below its best start, and counts every rollout."""
+    unc = Uncertainty.paper_default()
+    mc = monte_carlo(plant0, pismc, REF, unc, 6, chunk=6, t_final=T_SHORT, progress=False)
+    out = robustness.gradient_studies(plant0, pismc["pismc"], REF, unc, mc, "pismc", starts=4, steps=1, vertices=8,
+                                      sensitivity_batch=0, progress=False, log=lambda *_: None)  # fmt: skip
+    wc = out["worst_case"]
+    assert wc["vertices_scored"] == 8 and len(wc["starts"]) == 4
+    assert wc["rollouts"] == (4 + 8) + 4 * (1 + 1)  # the candidates scored, then 4 starts x (steps + 1)
+    assert wc["found"] >= wc["worst_sampled"] * (1 - 1e-9)  # at least the worst sample (no chattering here)
+    assert wc["found"] == pytest.approx(max(wc["per_start"]))

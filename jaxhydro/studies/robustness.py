@@ -26,10 +26,15 @@ def _params(values, i):
 
 
 def gradient_studies(plant, controller, reference, uncertainty, mc: montecarlo.MonteCarloResult, name: str, *,
-                     starts=4, steps=20, learning_rate=0.05, sensitivity_batch=32, objective="max",
+                     starts=4, steps=20, learning_rate=0.05, sensitivity_batch=32, objective="max", vertices=64,
                      progress=True, log=print) -> dict:  # fmt: skip
-    """Worst case from the `starts` worst Monte Carlo samples of controller `name`, and the
-    sensitivity ranking over `sensitivity_batch` finished samples."""
+    """Worst case and the sensitivity ranking over `sensitivity_batch` finished samples.
+
+    The worst case: the `starts` worst of the candidates, the `starts` worst Monte Carlo
+    samples of controller `name` and up to `vertices` vertices of the uncertainty box
+    (`Uncertainty.vertices`: a robust worst case often sits at a corner, which random
+    samples rarely reach), each scored by the gradient program once, are the starts of
+    the projected ascent. Its rollouts count the candidates' scoring too."""
     m = mc.metrics[name]
     cfg = mc.summary
     ro = worstcase.gradient_rollout(plant, controller, reference, uncertainty, cfg["t_final"], cfg["dt"])
@@ -40,16 +45,27 @@ def gradient_studies(plant, controller, reference, uncertainty, mc: montecarlo.M
     out = {}
     if starts and order.size:
         pick = order[:starts]
-        log(f"  worst case by gradient ({name}): {pick.size} starts x {steps} steps")
-        wc = worstcase.worst_case(ro, uncertainty, {n: v[pick] for n, v in draws.items()}, objective=objective,
+        corners = uncertainty.vertices(plant, vertices) if vertices else {n: v[:0] for n, v in draws.items()}
+        n_corners = len(next(iter(corners.values())))
+        cand = {n: np.concatenate([v[pick], corners[n]]) for n, v in draws.items()}
+        which = worstcase.OBJECTIVES.index(objective)
+        errs, cand_ok, _ = worstcase._evaluate_in_batches(ro, uncertainty, cand, objective, len(pick))
+        cand_score = np.where(cand_ok, errs[:, which], -np.inf)
+        chosen = np.argsort(-cand_score)[:starts]
+        log(f"  worst case by gradient ({name}): the {pick.size} worst samples and {n_corners} vertices scored, "
+            f"{chosen.size} starts x {steps} steps")  # fmt: skip
+        wc = worstcase.worst_case(ro, uncertainty, {n: v[chosen] for n, v in cand.items()}, objective=objective,
                                   steps=steps, learning_rate=learning_rate, progress=progress)  # fmt: skip
         best = int(np.argmax(wc["objective"]))
+        start_of = lambda i: (f"sample {int(pick[i])}" if i < pick.size else f"vertex {int(i - pick.size)}")
         out["worst_case"] = dict(
             objective=f"worst_joint_{objective}_error_rad", found=float(wc["objective"][best]),
             worst_sampled=float(score[order[0]]), found_parameters=_params(wc["values"], best),
             worst_sampled_parameters=_params(mc.values, int(order[0])), start_samples=pick.tolist(),
-            per_start=wc["objective"].tolist(), gradient_evaluations=wc["gradient_evaluations"],
-            rollouts=wc["rollouts"], wall_s=wc["wall_s"], steps=steps, learning_rate=learning_rate,
+            vertices_scored=n_corners, starts=[start_of(int(i)) for i in chosen],
+            per_start=wc["objective"].tolist(), gradient_evaluations=wc["gradient_evaluations"] + len(cand_score),
+            rollouts=wc["rollouts"] + len(cand_score), wall_s=wc["wall_s"], steps=steps,
+            learning_rate=learning_rate,
         )  # fmt: skip
     if sensitivity_batch and ok.any():
         pick = np.flatnonzero(ok)[:sensitivity_batch]
@@ -82,9 +98,17 @@ def figures(mc: montecarlo.MonteCarloResult, out: pathlib.Path, gradient: dict) 
 
 
 def run(plant, controllers: dict, reference, uncertainty, n_samples, *, out, gradient_for=("pismc",),
-        starts=4, steps=20, learning_rate=0.05, sensitivity_batch=32, log=print, progress=True, **mc_kw) -> dict:  # fmt: skip
+        starts=4, steps=20, vertices=64, learning_rate=0.05, sensitivity_batch=32, log=print, progress=True,
+        **mc_kw) -> dict:  # fmt: skip
     """Monte Carlo into `out`, gradient studies for the controllers in `gradient_for`, figures.
-    Returns the summary (also written to out/summary.json)."""
+    Returns the summary (also written to out/summary.json). The gradient studies'
+    settings are checked before the Monte Carlo starts."""
+    for name, v, least in (("starts", starts, 0), ("steps", steps, 1), ("vertices", vertices, 0),
+                           ("sensitivity_batch", sensitivity_batch, 0)):  # fmt: skip
+        if not isinstance(v, (int, np.integer)) or v < least:
+            raise ValueError(f"worst case: {name} must be an integer >= {least}, got {v!r}")
+    if not learning_rate > 0:
+        raise ValueError(f"worst case: learning_rate must be > 0, got {learning_rate!r}")
     mc = montecarlo.monte_carlo(plant, controllers, reference, uncertainty, n_samples, out=out, progress=progress,
                                 **mc_kw)  # fmt: skip
     out = pathlib.Path(out)
@@ -93,7 +117,7 @@ def run(plant, controllers: dict, reference, uncertainty, n_samples, *, out, gra
         for c in gradient_for:
             if c in controllers:
                 gradient[c] = gradient_studies(plant, controllers[c], reference, uncertainty, mc, c, starts=starts,
-                                               steps=steps, learning_rate=learning_rate,
+                                               steps=steps, vertices=vertices, learning_rate=learning_rate,
                                                sensitivity_batch=sensitivity_batch, progress=progress, log=log)  # fmt: skip
                 mc.summary["controllers"][c].update(gradient[c])
         mc.summary["figures"] = [p.name for p in figures(mc, out, gradient)]
