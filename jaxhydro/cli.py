@@ -90,7 +90,9 @@ def _tune(args) -> int:
         ref = CycloidalReference(**PAPER_MOTION)
         if not 0 <= args.smoothing < 1:
             raise ValueError(f"--smoothing must be in [0, 1), got {args.smoothing}")
-        cost = tuning.Cost(reduce=args.reduce, alpha=args.alpha, smoothing=args.smoothing)
+        if not 0 < args.margin_cap < float("inf"):
+            raise ValueError(f"--margin-cap must be a positive finite number, got {args.margin_cap}")
+        cost = tuning.Cost(reduce=args.reduce, alpha=args.alpha, smoothing=args.smoothing, margin_cap=args.margin_cap)
         report = tuning.run(default_plant(), args.controller, ref, unc, args.out, steps=args.steps, batch=args.batch,
                             holdout=args.holdout, seed=args.seed, learning_rate=args.learning_rate,
                             t_final=args.t_final, init=init, resume=args.resume, progress=not args.quiet,
@@ -225,6 +227,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--method", default="adam", choices=["adam", "lbfgs"],
                    help="adam (fresh plants each step unless --fixed-batch) or lbfgs (optax's L-BFGS direction on a "
                    "fixed batch, a backtracking line search on the cost: no step raises it) (default: %(default)s)")
+    t.add_argument("--margin-cap", type=float, default=2.0,
+                   help="PISMC: the sampled-loop margin m (docs/model.md 8) above which the cost is penalised; "
+                   "chatter begins near 2.2, and a faster motion raises m, so a lower cap leaves headroom "
+                   "(default: %(default)s)")
     t.add_argument("--smoothing", type=float, default=0.0,
                    help="smooth CVaR's kinks over this fraction of its value (Rockafellar-Uryasev with a softplus "
                    "hinge; 0: the exact mean of the worst alpha; the reports always use the exact one) "
