@@ -49,7 +49,7 @@ def gradient_studies(plant, controller, reference, uncertainty, mc: montecarlo.M
         n_corners = len(next(iter(corners.values())))
         cand = {n: np.concatenate([v[pick], corners[n]]) for n, v in draws.items()}
         which = worstcase.OBJECTIVES.index(objective)
-        errs, cand_ok, _ = worstcase._evaluate_in_batches(ro, uncertainty, cand, objective, len(pick))
+        errs, cand_ok, _ = worstcase.evaluate_in_batches(ro, uncertainty, cand, objective, len(pick))
         cand_score = np.where(cand_ok, errs[:, which], -np.inf)
         chosen = np.argsort(-cand_score)[:starts]
         log(f"  worst case by gradient ({name}): the {pick.size} worst samples and {n_corners} vertices scored, "

@@ -147,7 +147,7 @@ def worst_case(rollout: SampleRollout, uncertainty, start_draws: dict, *, object
     )  # fmt: skip
 
 
-def _evaluate_in_batches(rollout, uncertainty, draws, objective, batch):
+def evaluate_in_batches(rollout, uncertainty, draws, objective, batch):
     """`_evaluate` over `draws` (K samples) `batch` at a time (one compiled shape; the last
     batch padded with its last sample). Returns (errs, ok, grads) for the K samples."""
     k = len(next(iter(draws.values())))
@@ -161,7 +161,7 @@ def sensitivity(rollout: SampleRollout, uncertainty, draws: dict, batch: int | N
     at once. Rows: {"parameter", "joint" (1-based, or None for a shared draw),
     "gradient" (rad per draw unit), "spread", "effect_rad" = gradient x spread},
     largest |effect| first. Failed samples are left out of the mean."""
-    _, ok, grads = _evaluate_in_batches(rollout, uncertainty, draws, "rms", batch)
+    _, ok, grads = evaluate_in_batches(rollout, uncertainty, draws, "rms", batch)
     count = max(int(ok.sum()), 1)
     mask = lambda v: np.where(ok.reshape((-1,) + (1,) * (v.ndim - 1)), v, 0.0)
     grad = {n: np.sum(mask(v), axis=0) / count for n, v in grads.items()}
@@ -180,5 +180,5 @@ def mean_rms(rollout: SampleRollout, uncertainty, draws: dict, shift: dict, batc
     differentiates, for checks by finite differences (the errors of the same compiled
     program; its gradient output is not used)."""
     shifted = {n: np.asarray(v) + np.asarray(shift.get(n, 0.0)) for n, v in draws.items()}
-    errs, ok, _ = _evaluate_in_batches(rollout, uncertainty, shifted, "rms", batch)
+    errs, ok, _ = evaluate_in_batches(rollout, uncertainty, shifted, "rms", batch)
     return float(errs[ok, 1].mean())
