@@ -216,3 +216,14 @@ def test_worst_case_starts_from_the_worst_of_samples_and_vertices(plant0, pismc)
     assert wc["rollouts"] == (4 + 8) + 4 * (1 + 1)  # the candidates scored, then 4 starts x (steps + 1)
     assert wc["found"] >= wc["worst_sampled"] * (1 - 1e-9)  # at least the worst sample (no chattering here)
     assert wc["found"] == pytest.approx(max(wc["per_start"]))
+
+
+def test_balanced_chunks_keep_the_count_and_cap_and_drop_the_padding():
+    for n in (1, 5, 7, 10, 48, 1000, 10_000, 20_001):
+        for chunk in (1, 3, 4, 1024, 2048):
+            for d in (1, 2, 4):
+                k = montecarlo.balanced_chunk(n, chunk, d)
+                chunks = -(-n // k)
+                assert k <= max(chunk, d) and chunks == -(-n // chunk)  # never larger, never more chunks
+                assert chunks * k - n < chunks * d  # padding below one device row per chunk
+    assert montecarlo.balanced_chunk(10_000, 2048, 2) == 2000

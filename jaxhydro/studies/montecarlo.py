@@ -84,6 +84,15 @@ def check_settings(n_samples, chunk, n_steps, n_joints, save_every) -> None:
         )
 
 
+def balanced_chunk(n_samples: int, chunk: int, n_devices: int = 1) -> int:
+    """The chunk size actually run: as many chunks as `chunk` needs, made equal (so that the
+    last one is not mostly padding), rounded up to a multiple of the device count, never
+    above `chunk` (where chunk >= n_devices). 10,000 samples at chunk 2,048: 5 x 2,000."""
+    n_chunks = -(-n_samples // chunk)
+    even = -(-n_samples // n_chunks)
+    return min(chunk, -(-even // n_devices) * n_devices) if chunk >= n_devices else even
+
+
 @dataclasses.dataclass
 class MonteCarloResult:
     """What `monte_carlo` returns: the summary (as in summary.json), the sampled
@@ -181,9 +190,9 @@ def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n
     """Run `n_samples` closed loops per controller (`controllers`: name -> designed controller).
 
     seed: the `jax.random` seed (same seed, same samples and results). chunk:
-    samples per compiled batch (memory is bounded by it; at most n_samples; the
-    default 2,048 is 1,024 per device on two, per sample 15 % faster than 512
-    each). out: folder for the per-chunk results and the summary (None: keep in
+    samples per compiled batch at most (memory is bounded by it; the chunks are made
+    equal, `balanced_chunk`; the default 2,048 is 1,024 per device on two, per
+    sample 15 % faster than 512 each). out: folder for the per-chunk results and the summary (None: keep in
     memory only). resume:
     continue the study in `out` (settings must match). envelope_every: keep the
     tracking error every this many control periods (for envelopes). Every
@@ -200,7 +209,7 @@ def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n
     }
     cfg = next(iter(rollouts.values())).cfg
     check_settings(n_samples, chunk, cfg.n_steps, plant.n_joints, envelope_every)
-    chunk = min(chunk, n_samples)  # a study smaller than the chunk runs as one chunk of its size
+    chunk = balanced_chunk(n_samples, chunk, len(devices or jax.local_devices()))
     config = _config(plant, controllers, reference, uncertainty, n_samples, seed, chunk, t_final, dt, envelope_every)
     if out is None and jax.process_count() > 1:
         raise ValueError("a study over several processes needs an output folder (out) that all of them share")
