@@ -176,7 +176,8 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--seed", type=int, default=0, help="jax.random seed: same seed, same samples (default: %(default)s)")
     m.add_argument("--out", default="montecarlo_out", help="output folder (default: %(default)s)")
     m.add_argument("--chunk", type=int, default=2048,
-                   help="samples per compiled batch; memory is bounded by it (default: %(default)s)")
+                   help="samples per compiled batch at most (the chunks are made equal: 10000 samples run as "
+                   "5 x 2000); memory is bounded by it (default: %(default)s)")
     m.add_argument("--resume", action="store_true",
                    help="continue the study in --out: finished chunks are read back, not recomputed "
                    "(refused if the settings differ)")  # fmt: skip
