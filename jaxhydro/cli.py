@@ -228,7 +228,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--method", default="adam", choices=["adam", "lbfgs"],
                    help="adam (fresh plants each step unless --fixed-batch) or lbfgs (optax's L-BFGS direction on a "
                    "fixed batch, a backtracking line search on the cost: no step raises it) (default: %(default)s)")
-    t.add_argument("--margin-cap", type=float, default=2.0,
+    t.add_argument("--margin-cap", type=float, default=1.6,
                    help="PISMC: the sampled-loop margin m (docs/model.md 8) above which the cost is penalised; "
                    "chatter begins near 2.2, and a faster motion raises m, so a lower cap leaves headroom "
                    "(default: %(default)s)")

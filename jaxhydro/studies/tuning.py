@@ -147,7 +147,8 @@ class Cost(eqx.Module):
     tv: jax.Array = eqx.field(default=1.0, converter=_f)  # x mean_j relu(TV(U_j) / (T tv_cap) - 1)^2
     tv_cap: jax.Array = eqx.field(default=20.0, converter=_f)  # V/s per joint (smooth runs: 2-3)
     margin: jax.Array = eqx.field(default=1e3, converter=_f)  # x relu(m - cap)^2, docs/model.md 8 (PISMC)
-    margin_cap: jax.Array = eqx.field(default=2.0, converter=_f)
+    margin_cap: jax.Array = eqx.field(default=1.6, converter=_f)  # chatter starts near 2.2; a faster motion
+    # raises m, and gains tuned to a cap of 2.0 chattered on 9 of 512 plants at 90 % of the motion's time
     failure_cost: jax.Array = eqx.field(default=1e4, converter=_f)  # a failed sample (no gradient)
     reduce: str = eqx.field(default="cvar", static=True)  # "mean" or "cvar"
     alpha: float = eqx.field(default=0.1, static=True)  # CVaR level: the mean of the worst alpha fraction
