@@ -48,13 +48,11 @@ def gradient_studies(plant, controller, reference, uncertainty, mc: montecarlo.M
         corners = uncertainty.vertices(plant, vertices) if vertices else {n: v[:0] for n, v in draws.items()}
         n_corners = len(next(iter(corners.values())))
         cand = {n: np.concatenate([v[pick], corners[n]]) for n, v in draws.items()}
-        which = worstcase.OBJECTIVES.index(objective)
-        errs, cand_ok, _ = worstcase.evaluate_in_batches(ro, uncertainty, cand, objective, len(pick))
-        cand_score = np.where(cand_ok, errs[:, which], -np.inf)
-        chosen = np.argsort(-cand_score)[:starts]
+        n_cand = pick.size + n_corners
+        chosen, start_draws = worstcase.best_starts(ro, uncertainty, cand, pick.size, objective)
         log(f"  worst case by gradient ({name}): the {pick.size} worst samples and {n_corners} vertices scored, "
             f"{chosen.size} starts x {steps} steps")  # fmt: skip
-        wc = worstcase.worst_case(ro, uncertainty, {n: v[chosen] for n, v in cand.items()}, objective=objective,
+        wc = worstcase.worst_case(ro, uncertainty, start_draws, objective=objective,
                                   steps=steps, learning_rate=learning_rate, progress=progress)  # fmt: skip
         best = int(np.argmax(wc["objective"]))
         start_of = lambda i: (f"sample {int(pick[i])}" if i < pick.size else f"vertex {int(i - pick.size)}")
@@ -63,8 +61,8 @@ def gradient_studies(plant, controller, reference, uncertainty, mc: montecarlo.M
             worst_sampled=float(score[order[0]]), found_parameters=_params(wc["values"], best),
             worst_sampled_parameters=_params(mc.values, int(order[0])), start_samples=pick.tolist(),
             vertices_scored=n_corners, starts=[start_of(int(i)) for i in chosen],
-            per_start=wc["objective"].tolist(), gradient_evaluations=wc["gradient_evaluations"] + len(cand_score),
-            rollouts=wc["rollouts"] + len(cand_score), wall_s=wc["wall_s"], steps=steps,
+            per_start=wc["objective"].tolist(), gradient_evaluations=wc["gradient_evaluations"] + n_cand,
+            rollouts=wc["rollouts"] + n_cand, wall_s=wc["wall_s"], steps=steps,
             learning_rate=learning_rate,
         )  # fmt: skip
     if sensitivity_batch and ok.any():

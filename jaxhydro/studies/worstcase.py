@@ -154,6 +154,16 @@ def evaluate_in_batches(rollout, uncertainty, draws, objective, batch):
     return batch_lib.in_chunks(lambda part: _evaluate(rollout, uncertainty, part, objective), draws, batch or k)
 
 
+def best_starts(rollout: SampleRollout, uncertainty, candidates: dict, k: int, objective: str = "max"):
+    """The k worst of `candidates` (name -> (C, ...) draws, e.g. the worst samples and the box's
+    vertices) by the gradient program's worst-joint error, scored k at a time (the ascent's
+    compiled shape); a failed candidate ranks last. Returns (indices (k,), their draws)."""
+    errs, ok, _ = evaluate_in_batches(rollout, uncertainty, candidates, objective, k)
+    score = np.where(ok, errs[:, OBJECTIVES.index(objective)], -np.inf)
+    chosen = np.argsort(-score)[:k]
+    return chosen, {n: v[chosen] for n, v in candidates.items()}
+
+
 def sensitivity(rollout: SampleRollout, uncertainty, draws: dict, batch: int | None = None) -> list[dict]:
     """Ranked sensitivities of the mean worst-joint RMS error (rad) over the samples `draws`
     (name -> (K, ...)) to a common shift of each parameter's draw, times its standard
