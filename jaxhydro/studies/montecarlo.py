@@ -192,9 +192,9 @@ def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n
     seed: the `jax.random` seed (same seed, same samples and results). chunk:
     samples per compiled batch at most (memory is bounded by it; the chunks are made
     equal, `balanced_chunk`; the default 2,048 is 1,024 per device on two, per
-    sample 15 % faster than 512 each). out: folder for the per-chunk results and the summary (None: keep in
-    memory only). resume:
-    continue the study in `out` (settings must match). envelope_every: keep the
+    sample 15 % faster than 512 each). out: folder for the per-chunk results and
+    the summary (None: keep in memory only). resume: continue the study in `out`
+    (settings must match). envelope_every: keep the
     tracking error every this many control periods (for envelopes). Every
     setting is checked before anything compiles.
     """
