@@ -81,6 +81,8 @@ def _tune(args) -> int:
         for name in ("steps", "batch", "holdout"):
             if getattr(args, name) < 1:
                 raise ValueError(f"--{name} must be >= 1, got {getattr(args, name)}")
+        if args.schedule < 0 or args.schedule == 1:
+            raise ValueError(f"--schedule must be 0 (fixed gains) or a number of knots >= 2, got {args.schedule}")
         if args.vertices < 0:
             raise ValueError(f"--vertices must be >= 0, got {args.vertices}")
         if not args.max_step > 0:
@@ -92,12 +94,16 @@ def _tune(args) -> int:
             raise ValueError(f"--smoothing must be in [0, 1), got {args.smoothing}")
         if not 0 < args.margin_cap < float("inf"):
             raise ValueError(f"--margin-cap must be a positive finite number, got {args.margin_cap}")
-        cost = tuning.Cost(reduce=args.reduce, alpha=args.alpha, smoothing=args.smoothing, margin_cap=args.margin_cap)
+        if not 0 <= args.roughness < float("inf"):
+            raise ValueError(f"--roughness must be a finite number >= 0, got {args.roughness}")
+        cost = tuning.Cost(reduce=args.reduce, alpha=args.alpha, smoothing=args.smoothing, margin_cap=args.margin_cap,
+                           roughness=args.roughness)  # fmt: skip
         report = tuning.run(default_plant(), args.controller, ref, unc, args.out, steps=args.steps, batch=args.batch,
                             holdout=args.holdout, seed=args.seed, learning_rate=args.learning_rate,
                             t_final=args.t_final, init=init, resume=args.resume, progress=not args.quiet,
                             cost=cost, fresh_samples=not args.fixed_batch, tune_c3=args.tune_c3,
                             method=args.method, vertices=args.vertices, max_step=args.max_step,
+                            schedule=args.schedule,
                             baseline_methods=[m for m in args.baselines.split(",") if m] if args.baselines else ())  # fmt: skip
     except (ValueError, TypeError) as exc:
         print(f"jaxhydro tune: {exc}", file=sys.stderr)
@@ -243,6 +249,13 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--max-step", type=float, default=0.5,
                    help="lbfgs: longest step in log-gain units (default: %(default)s)")
     t.add_argument("--tune-c3", action="store_true", help="also tune PISMC's surface weights c3")
+    t.add_argument("--schedule", type=int, default=0, metavar="K",
+                   help="schedule the gains over the motion: one set per knot at K >= 2 times evenly spaced on "
+                   "[0, --t-final], the controller interpolating their designs in time (PISMC: 13 K parameters); "
+                   "0: fixed gains (default: %(default)s)")
+    t.add_argument("--roughness", type=float, default=0.0,
+                   help="with --schedule: add this weight x the sum of squared steps of the raw (log) gains from one "
+                   "knot to the next to the cost, a prior for smooth schedules (default: %(default)s)")
     t.add_argument("--uncertainty", metavar="SPEC.json", help="as for montecarlo (default: the paper's)")
     t.add_argument("--gains", metavar="gains.json", help="start from these gains (default: the defaults)")
     t.add_argument("--holdout", type=int, default=512, help="held-out plants for the evaluation (default: %(default)s)")

@@ -7,7 +7,9 @@ A controller is a small pytree with
   state xi;
 * `integrand(x, xd) -> xi'`: the rate of its integral state (empty if none);
 
-from which the base class derives the sampled-data pair
+and `at(t) -> controller`, the controller in force at time t (itself; a gain
+schedule, `jaxhydro.schedule.Scheduled`, interpolates its designs), from
+which the base class derives the sampled-data pair
 
 * `init(t0, x0, reference) -> state`,
 * `step(state, t, x, reference) -> (u, info, state)` (and `step_desired`,
@@ -59,13 +61,17 @@ class AbstractController(eqx.Module):
     def integrand(self, x, xd) -> Float[Array, " k"]:
         return jnp.zeros(0, dtype=x.dtype)
 
+    def at(self, t) -> "AbstractController":
+        """The controller in force at time t (s): itself, unless its gains vary with time."""
+        return self
+
     def desired(self, t, reference):
         """(Xd (3N,), thm_d''' (N,)) at time t."""
         return reference.motor_state(t, self.n_g)
 
     def init(self, t0, x0, reference) -> ControllerState:
         xd, _ = self.desired(t0, reference)
-        rate = self.integrand(x0, xd)
+        rate = self.at(t0).integrand(x0, xd)
         return ControllerState(xi=jnp.zeros_like(rate), rate=rate, t=jnp.asarray(t0, x0.dtype))
 
     def step(self, state: ControllerState, t, x, reference):
@@ -74,9 +80,10 @@ class AbstractController(eqx.Module):
 
     def step_desired(self, state: ControllerState, t, x, xd, jd):
         """`step` with the desired state xd and jerk jd given (e.g. tabulated in advance)."""
-        rate = self.integrand(x, xd)
+        now = self.at(t)
+        rate = now.integrand(x, xd)
         xi = state.xi + 0.5 * (t - state.t) * (state.rate + rate)
-        u, info = self.law(x, xd, jd, xi)
+        u, info = now.law(x, xd, jd, xi)
         return u, info, ControllerState(xi=xi, rate=rate, t=jnp.asarray(t, x.dtype))
 
 

@@ -202,7 +202,9 @@ def sampled_loop_margin(plant: Plant, controller: PISMC, reference, ts, dt: floa
     at the reference states Xd(t) for t in `ts` (on the sliding surface: Z = 0,
     sigma = 0, so ||sigma|| + delta = delta), over both signs of U, P_L from the
     reference state; the spectral norm bounds lambda_max. Returns the largest m
-    (traceable, differentiable). The true margin (||sigma|| > 0) is smaller. spec: the
+    (traceable, differentiable). The true margin (||sigma|| > 0) is smaller. A gain
+    schedule of PISMCs (`jaxhydro.schedule.Scheduled`) is scored at each t with the
+    gains in force then. spec: the
     arm's `ArmSpec`, for a plant whose geometry is traced (a study's sample); by default
     the fast kernel is used where the plant's geometry allows it (resolved here, before the
     jit traces the plant).
@@ -227,17 +229,17 @@ def top_eigenvalue(a: Float[Array, "n n"], squarings: int = 10) -> Float[Array, 
 
 @eqx.filter_jit
 def _margin(plant: Plant, controller: PISMC, reference, ts, dt, spec):
-    width = controller.switching.width
     n = plant.n_joints
 
     def at(t):
         xd, jd = controller.desired(t, reference)
-        rho = controller.gammas[1] * safe_norm(xd) + controller.gammas[2] * safe_norm(controller.omega(xd, jd))
+        now = controller.at(t)  # a gain schedule's PISMC at t
+        rho = now.gammas[1] * safe_norm(xd) + now.gammas[2] * safe_norm(now.omega(xd, jd))
         lam = []
         for s in (1.0, -1.0):
             _, b_r = _drift_and_input_matrix(plant, spec, xd, jnp.full(n, s, xd.dtype))
-            g = b_r @ controller.b_bar_inv  # |lambda_max| <= ||g||_2
+            g = b_r @ now.b_bar_inv  # |lambda_max| <= ||g||_2
             lam.append(jnp.sqrt(top_eigenvalue(g.T @ g)))
-        return dt * rho / width * jnp.maximum(*lam)
+        return dt * rho / now.switching.width * jnp.maximum(*lam)
 
     return jnp.max(jax.vmap(at)(jnp.asarray(ts)))

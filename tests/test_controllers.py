@@ -1,5 +1,5 @@
 """PISMC and IJC design (docs/model.md 5-6): exact pole placement, exact feedforward,
-switching functions, uncertainty bounds, and bad input."""
+switching functions, uncertainty bounds, gain schedules, and bad input."""
 
 import jax
 import jax.numpy as jnp
@@ -149,3 +149,36 @@ def test_bad_ijc_design_and_reference_length(plant0):
         jh.PISMC.design(plant0, short)
     with pytest.raises(ValueError, match="reference has 2 joints, the plant 3"):
         jh.IJC.design(plant0, short)
+
+
+def test_a_gain_schedule_interpolates_its_designs_in_time(plant10):
+    """Scheduled: the knots' designs at the knots, their linear blend between, the end
+    designs outside; a rollout follows the design in force (up to the switch it is the
+    first design's rollout, then it is not), and a constant schedule is the controller."""
+    from jaxhydro.schedule import Scheduled
+
+    ref = REF
+    a = jh.PISMC.design(plant10, ref)
+    b = jh.PISMC.design(plant10, ref, poles=(-60.0, -90.0, -130.0), gammas=(2e3, 8e4, 1.2e5), delta=2.5e4)
+    s = Scheduled.stack([0.0, 1.0], [a, b])
+    for t, w in ((0.0, 0.0), (0.25, 0.25), (1.0, 1.0), (-1.0, 0.0), (7.0, 1.0)):
+        at = s.at(t)
+        for x, y0, y1 in zip(*(jax.tree_util.tree_leaves(c) for c in (at, a, b))):
+            np.testing.assert_allclose(x, (1 - w) * y0 + w * y1, rtol=1e-14, atol=1e-14 * float(np.max(np.abs(y1))))
+    # A until 0.1 s, B from 0.1 + 1 ms: the rollouts agree on the first 101 samples, then part
+    switch = Scheduled.stack([0.0, 0.1, 0.101, 0.2], [a, a, b, b])
+    ra, rs = (jh.simulate(plant10, c, ref, t_final=0.2) for c in (a, switch))
+    np.testing.assert_allclose(rs.x[:101], ra.x[:101], rtol=1e-9, atol=1e-12)  # (1 - w) a + w a rounds
+    assert float(jnp.max(jnp.abs(rs.u[110:] - ra.u[110:]))) > 1e-3
+    # a constant schedule is the controller (up to the rounding of (1 - w) a + w a)
+    const = Scheduled.stack(switch.knots, [a] * 4)  # the same shapes: the same compiled rollout
+    np.testing.assert_allclose(jh.simulate(plant10, const, ref, t_final=0.2).x, ra.x, rtol=1e-9, atol=1e-12)
+    ts = jnp.linspace(0.0, 3.0, 31)
+    np.testing.assert_allclose(design.sampled_loop_margin(plant10, const, ref, ts),
+                               design.sampled_loop_margin(plant10, a, ref, ts), rtol=1e-12)  # fmt: skip
+    with pytest.raises(ValueError, match="strictly increasing"):
+        Scheduled.stack([0.0, 0.0], [a, b])
+    with pytest.raises(ValueError, match="one controller per knot"):
+        Scheduled.stack([0.0, 1.0, 2.0], [a, b])
+    with pytest.raises(TypeError, match="depends on time"):
+        s.law(ra.x[0], ra.x[0], jnp.zeros(3), jnp.zeros(3))

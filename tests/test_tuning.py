@@ -1,5 +1,6 @@
 """Gain tuning: the parameterisation, the guards, checkpoints and resume, the margin."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -144,3 +145,44 @@ def test_smoothed_cvar_bounds_the_exact_one_and_has_a_weighted_mean_gradient():
         for i in (int(jnp.argmax(c)), int(jnp.argsort(c)[-10]), int(jnp.argmin(c))):
             e = jnp.zeros_like(c).at[i].set(1e-6)
             np.testing.assert_allclose(g[i], (f(c + e) - f(c - e)) / 2e-6, rtol=1e-5, atol=1e-9)
+
+
+def test_scheduled_gains_gradient_roughness_and_gains_file(plant0):
+    """Gains scheduled over 3 knots (39 parameters): start equal to the fixed gains'
+    controller, the cost's gradient against central differences on every one, the
+    roughness prior, and the gains file designs the same schedule (and is refused when
+    malformed)."""
+    from jax.flatten_util import ravel_pytree
+
+    unc = Uncertainty.paper_default()
+    g0 = tuning.initial_gains("pismc", plant0, REF, schedule=3, t_final=0.2)
+    assert g0.knots == (0.0, 0.1, 0.2)
+    _same(g0.design(plant0, REF).at(0.13), jh.PISMC.design(plant0, REF))  # a constant start: the defaults
+    obj = tuning.make_objective(plant0, g0, REF, unc, t_final=0.2)
+    draws = tuning.evaluation_draws(unc, plant0, 0, 2)
+    (_, _), grad = tuning.value_and_grad(obj, g0, draws)
+    flat, unravel = ravel_pytree(g0)
+    g = np.asarray(ravel_pytree(grad)[0])
+    assert flat.shape == (39,)  # per knot: 9 poles, 3 gammas, delta
+    h = 1e-3
+    cost = lambda x: float(tuning.forward(obj, unravel(x), draws)[0])
+    fd = np.array([(cost(flat.at[i].add(h)) - cost(flat.at[i].add(-h))) / (2 * h) for i in range(flat.size)])
+    np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-6 * np.max(np.abs(fd)))
+    assert all(np.max(np.abs(grad.gains.raw_poles[k])) > 0 for k in range(3))  # every knot's design acts
+    # the roughness prior: zero for a constant schedule, its weight x the squared knot-to-knot steps
+    bump = unravel(flat.at[9].add(0.3))  # the middle knot's first pole (raw_poles[1, 0, 0]): two steps of 0.3
+    assert float(g0.roughness()) == 0.0 and float(bump.roughness()) == pytest.approx(2 * 0.3**2, rel=1e-12)
+    rough = eqx.tree_at(lambda o: o.cost.roughness, obj, jnp.asarray(2.0))  # a traced weight: no recompile
+    added = float(tuning.forward(rough, bump, draws)[0]) - float(tuning.forward(obj, bump, draws)[0])
+    assert added == pytest.approx(2.0 * 2 * 0.3**2, rel=1e-9)
+    moved = unravel(flat + 0.01 * jnp.sin(jnp.arange(flat.size)))
+    # the gains file: same design, read back as tunable gains, checked
+    file = gains.check(moved.to_json())
+    _same(gains.design("pismc", plant0, REF, file).designs, moved.design(plant0, REF).designs)
+    _same(tuning.initial_gains("pismc", plant0, REF, file), moved)
+    with pytest.raises(ValueError, match="strictly increasing"):
+        gains.check({**file, "knots": [0.0, 0.2, 0.1]})
+    with pytest.raises(ValueError, match="one value per knot"):
+        gains.check({**file, "gammas": [[1e3, 1e5, 1e5]] * 2})
+    with pytest.raises(ValueError, match="number of knots >= 2"):
+        tuning.initial_gains("pismc", plant0, REF, schedule=1)

@@ -126,16 +126,18 @@ def _simulate_continuous(plant, controller, reference, x0, max_error, cfg, spec=
 
     def control(t, x, xi):
         xd, jd = controller.desired(t, reference)
-        return controller.law(x, xd, jd, xi)
+        return controller.at(t).law(x, xd, jd, xi)
 
     def rhs(t, y, args):
         x, xi = y
         xd, jd = controller.desired(t, reference)
-        u, _ = controller.law(x, xd, jd, xi)
-        return plant_rhs(x, u), controller.integrand(x, xd)
+        now = controller.at(t)
+        u, _ = now.law(x, xd, jd, xi)
+        return plant_rhs(x, u), now.integrand(x, xd)
 
-    xd0, _ = controller.desired(jnp.zeros((), dtype), reference)
-    y0 = (x0, jnp.zeros_like(controller.integrand(x0, xd0)))
+    t0 = jnp.zeros((), dtype)
+    xd0, _ = controller.desired(t0, reference)
+    y0 = (x0, jnp.zeros_like(controller.at(t0).integrand(x0, xd0)))
     ts = jnp.arange(cfg.n_steps + 1, dtype=dtype) * cfg.dt
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(rhs), cfg.solver, ts[0], ts[-1], cfg.dt / 4, y0,

@@ -3,6 +3,9 @@
 PISMC: {"controller": "pismc", "poles": [[p11, p12, p13], ...], "gammas": [g1, g2, g3],
 "delta": d, "c3": [c1, c2, c3]} (the keyword arguments of `PISMC.design`);
 IJC: {"controller": "ijc", "poles": [[...], ...]}. Keys left out take the defaults.
+Scheduled gains (`jaxhydro tune --schedule K`) add "knots": [t_1, ..., t_K] (s) and
+give every gain one value per knot (a leading axis of K: "poles" (K, N, 3), "gammas"
+(K, 3), "delta" (K,), "c3" (K, N)); they design a `jaxhydro.schedule.Scheduled`.
 """
 
 from __future__ import annotations
@@ -10,8 +13,11 @@ from __future__ import annotations
 import json
 import pathlib
 
+import numpy as np
+
 from ..ijc import IJC
 from ..pismc import PISMC
+from ..schedule import Scheduled
 
 CONTROLLERS = {"pismc": PISMC, "ijc": IJC}
 GAIN_KEYS = {"pismc": ("poles", "gammas", "delta", "c3"), "ijc": ("poles",)}
@@ -42,9 +48,18 @@ def check(gains: dict, where: str = "gains") -> dict:
     if not isinstance(gains, dict) or gains.get("controller") not in CONTROLLERS:
         raise ValueError(f"{where}: 'controller' must be one of {sorted(CONTROLLERS)}")
     name = gains["controller"]
-    extra = set(gains) - set(GAIN_KEYS[name]) - {"controller"}
+    extra = set(gains) - set(GAIN_KEYS[name]) - {"controller", "knots"}
     if extra:
-        raise ValueError(f"{where}: unknown key(s) {sorted(extra)} for {name}; allowed: {list(GAIN_KEYS[name])}")
+        raise ValueError(f"{where}: unknown key(s) {sorted(extra)} for {name}; allowed: "
+                         f"{list(GAIN_KEYS[name]) + ['knots']}")  # fmt: skip
+    if "knots" in gains:
+        knots = np.asarray(gains["knots"], dtype=float)
+        if knots.ndim != 1 or len(knots) < 2 or not np.all(np.isfinite(knots)) or not np.all(np.diff(knots) > 0):
+            raise ValueError(f"{where}: 'knots' must be at least 2 strictly increasing times (s), got {gains['knots']}")
+        for key in set(gains) & set(GAIN_KEYS[name]):
+            if np.shape(gains[key])[:1] != knots.shape:
+                raise ValueError(f"{where}: scheduled {key!r} must have one value per knot (leading axis "
+                                 f"{len(knots)}), got shape {np.shape(gains[key])}")  # fmt: skip
     return gains
 
 
@@ -58,5 +73,9 @@ def design(name: str, plant, reference, gains: dict | None = None):
         if gains["controller"] != name:
             raise ValueError(f"the gains are for {gains['controller']!r}, not {name!r}")
         kw = {k: v for k, v in gains.items() if k != "controller"}
-    return CONTROLLERS[name].design(plant, reference, **kw)
+    knots = kw.pop("knots", None)
+    if knots is None:
+        return CONTROLLERS[name].design(plant, reference, **kw)
+    per_knot = [{k: np.asarray(v)[i] for k, v in kw.items()} for i in range(len(knots))]
+    return Scheduled.stack(knots, [CONTROLLERS[name].design(plant, reference, **g) for g in per_knot])
 

@@ -31,6 +31,9 @@
   plants and under `unseen_conditions` (faster, heavier, weaker), against the start.
 * `baselines`: CMA-ES and Nelder-Mead on the same cost and budget, counted in
   forward-rollout equivalents (`forward_equivalents`).
+* Gain scheduling (`ScheduledGains`, `schedule=K`): one gains set per knot time,
+  the controller interpolating their designs (`jaxhydro.schedule.Scheduled`): 13 K
+  parameters for PISMC, where a derivative-free method's cost grows with the dimension.
 """
 
 from __future__ import annotations
@@ -53,6 +56,7 @@ from .. import design as design_lib
 from ..ijc import DEFAULT_POLES as IJC_POLES, IJC
 from ..pismc import DEFAULT_DELTA, DEFAULT_GAMMAS, DEFAULT_POLES as PISMC_POLES, PISMC
 from ..rollout import Status
+from ..schedule import Scheduled
 from . import batch as batch_lib
 from .batch import SampleRollout
 
@@ -117,12 +121,55 @@ class IJCGains(eqx.Module):
 GAINS = {"pismc": PISMCGains, "ijc": IJCGains}
 
 
-def initial_gains(name: str, plant, reference, gains: dict | None = None, tune_c3: bool = False):
-    """Tunable gains of controller `name`, starting from a gains dict (default: the defaults)."""
+class ScheduledGains(eqx.Module):
+    """Gains scheduled over the motion (`jaxhydro.schedule.Scheduled`): `gains` (PISMCGains
+    or IJCGains) with a leading knot axis (K) on every leaf, designed at each knot time
+    `knots` (s, static: not tuned). PISMC at K knots: 13 K parameters (16 K with c3)."""
+
+    gains: PISMCGains | IJCGains
+    knots: tuple = eqx.field(static=True)
+
+    @classmethod
+    def constant(cls, gains, knots) -> "ScheduledGains":
+        """The same gains at every knot (a schedule that starts where fixed gains are)."""
+        k = len(knots)
+        return cls(jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (k,) + a.shape), gains),
+                   tuple(float(t) for t in knots))  # fmt: skip
+
+    def values(self) -> dict:
+        return self.gains.values()
+
+    def design(self, plant, reference) -> Scheduled:
+        return Scheduled(jnp.asarray(self.knots), eqx.filter_vmap(lambda g: g.design(plant, reference))(self.gains))
+
+    def to_json(self) -> dict:
+        return {**self.gains.to_json(), "knots": list(self.knots)}
+
+    def roughness(self) -> jax.Array:
+        """Sum of the squared steps of every raw gain (log units) from one knot to the next."""
+        return sum(jnp.sum(jnp.diff(a, axis=0) ** 2) for a in jax.tree_util.tree_leaves(self.gains))
+
+
+def initial_gains(name: str, plant, reference, gains: dict | None = None, tune_c3: bool = False,
+                  schedule: int = 0, t_final: float = 3.0):  # fmt: skip
+    """Tunable gains of controller `name`, starting from a gains dict (default: the defaults).
+    schedule K >= 2: the gains scheduled over K knots evenly spaced on [0, t_final], each
+    starting at the dict's gains; a scheduled dict (with "knots") is taken as it is."""
     if name not in GAINS:
         raise ValueError(f"unknown controller {name!r}; choose from {sorted(GAINS)}")
+    if not isinstance(schedule, (int, np.integer)) or schedule < 0 or schedule == 1:
+        raise ValueError(f"schedule must be 0 (fixed gains) or a number of knots >= 2, got {schedule!r}")
     kw = {k: v for k, v in (gains or {}).items() if k != "controller"}
-    return GAINS[name].from_values(plant.n_joints, tune_c3=tune_c3, plant=plant, reference=reference, **kw)
+    knots = kw.pop("knots", None)
+    if knots is not None:  # one gains set per knot
+        if schedule:
+            raise ValueError("the start gains are already scheduled (they have 'knots'): leave schedule at 0")
+        per_knot = [{k: np.asarray(v)[i] for k, v in kw.items()} for i in range(len(knots))]
+        sets = [GAINS[name].from_values(plant.n_joints, tune_c3=tune_c3, plant=plant, reference=reference, **g)
+                for g in per_knot]  # fmt: skip
+        return ScheduledGains(jax.tree_util.tree_map(lambda *a: jnp.stack(a), *sets), tuple(map(float, knots)))
+    g = GAINS[name].from_values(plant.n_joints, tune_c3=tune_c3, plant=plant, reference=reference, **kw)
+    return ScheduledGains.constant(g, np.linspace(0.0, t_final, schedule)) if schedule else g
 
 
 # --- the robust cost ----------------------------------------------------------------
@@ -150,6 +197,8 @@ class Cost(eqx.Module):
     margin_cap: jax.Array = eqx.field(default=1.6, converter=_f)  # chatter starts near 2.2; a faster motion
     # raises m, and gains tuned to a cap of 2.0 chattered on 9 of 512 plants at 90 % of the motion's time
     failure_cost: jax.Array = eqx.field(default=1e4, converter=_f)  # a failed sample (no gradient)
+    roughness: jax.Array = eqx.field(default=0.0, converter=_f)  # x sum of squared raw-gain steps between
+    # neighbouring knots of a gain schedule (`ScheduledGains.roughness`; fixed gains: 0), added to the batch cost
     reduce: str = eqx.field(default="cvar", static=True)  # "mean" or "cvar"
     alpha: float = eqx.field(default=0.1, static=True)  # CVaR level: the mean of the worst alpha fraction
     smoothing: float = eqx.field(default=0.0, static=True)  # CVaR's kinks smoothed over this fraction of it
@@ -230,7 +279,7 @@ class Objective(eqx.Module):
             result = ro.simulate(plant)
             cost, terms, ok, chattering = self.cost.per_sample(result, plant, self.t_final)
             margin = jnp.zeros((), cost.dtype)
-            if isinstance(ctrl, PISMC):  # on this sample's plant: a stiffer one has less margin
+            if isinstance(ctrl.at(0.0), PISMC):  # on this sample's plant: a stiffer one has less margin
                 margin = design_lib.sampled_loop_margin(plant, ctrl, self.reference, self.margin_ts, spec=ro.spec)
                 terms["margin"] = self.cost.margin * jax.nn.relu(margin - self.cost.margin_cap) ** 2
                 cost = cost + terms["margin"]
@@ -251,9 +300,13 @@ class Objective(eqx.Module):
 
     def __call__(self, gains, draws):
         s = self.per_sample(gains, draws)
+        terms = {k: jnp.mean(v) for k, v in s["terms"].items()}
         total = self.cost.reduce_batch(s["cost"])
-        aux = dict(terms={k: jnp.mean(v) for k, v in s["terms"].items()}, n_failed=jnp.sum(~s["ok"]),
-                   margin=jnp.max(s["margin"]), n_chattering=jnp.sum(s["chattering"]))  # fmt: skip
+        if isinstance(gains, ScheduledGains):  # a prior on the schedule, not a sample's cost
+            terms["roughness"] = self.cost.roughness * gains.roughness()
+            total = total + terms["roughness"]
+        aux = dict(terms=terms, n_failed=jnp.sum(~s["ok"]), margin=jnp.max(s["margin"]),
+                   n_chattering=jnp.sum(s["chattering"]))  # fmt: skip
         return total, aux
 
 
@@ -381,7 +434,7 @@ METHODS = ("adam", "lbfgs")
 
 
 def tune(plant, controller: str, reference, uncertainty, *, method="adam", optimizer=None, steps=200, batch=64,
-         fresh_samples=True, seed=0, t_final=3.0, dt=1e-3, init: dict | None = None, tune_c3=False,
+         fresh_samples=True, seed=0, t_final=3.0, dt=1e-3, init: dict | None = None, tune_c3=False, schedule=0,
          cost: Cost | None = None, vertices=0, eval_vertices=None, clip=1.0, max_step=0.5, max_backtracks=8, eval_every=10,
          eval_batch=None, check_every=25, jump_factor=5.0, max_rejections=10, checkpoint_every=10, out=None,
          resume=False, progress=True, log=print) -> TuneResult:  # fmt: skip
@@ -399,7 +452,9 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
     (`Uncertainty.vertices`; a fresh batch its own subset where the box has more): the
     rare corners where a plant fails are seen. The evaluation batch holds
     `eval_vertices` (default: 64 where vertices > 0, else none). init: a gains dict to start from (default: the
-    controller's defaults). Each history record counts the sample rollouts spent
+    controller's defaults). schedule K >= 2: tune gains scheduled over the motion, one
+    set per knot at K times evenly spaced on [0, t_final] (`ScheduledGains`, 13 K
+    parameters for PISMC), all starting at init's. Each history record counts the sample rollouts spent
     (`rollouts`: "gradient" through value-and-gradient, "forward" cost only).
     Returns a `TuneResult`; with `out`, writes out/checkpoint.pkl and
     out/history.json every `checkpoint_every` steps.
@@ -419,7 +474,7 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
         raise ValueError(f"max_step must be > 0 (log-gain units), got {max_step}")
     fresh_samples = fresh_samples and method == "adam"
     optimizer = optax.chain(optax.clip_by_global_norm(clip), optimizer or optax.adam(0.02)) if method == "adam" else _LBFGS
-    gains0 = initial_gains(controller, plant, reference, init, tune_c3)
+    gains0 = initial_gains(controller, plant, reference, init, tune_c3, schedule, t_final)
     objective = make_objective(plant, gains0, reference, uncertainty, t_final, dt, cost)
     eval_draws = evaluation_draws(uncertainty, plant, seed, eval_batch or batch, eval_vertices)
     fixed = training_draws(uncertainty, plant, seed, batch, vertices=vertices)
@@ -646,7 +701,8 @@ def run(plant, controller, reference, uncertainty, out, *, steps=200, batch=64, 
     from .. import plotting
     from . import montecarlo
 
-    initial_gains(controller, plant, reference, init)  # a bad gains file is refused before anything is written
+    # a bad gains file or schedule is refused before anything is written
+    initial_gains(controller, plant, reference, init, schedule=kw.get("schedule", 0), t_final=t_final)
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     optimizer = optax.adam(learning_rate) if method == "adam" else None
@@ -658,6 +714,7 @@ def run(plant, controller, reference, uncertainty, out, *, steps=200, batch=64, 
     candidates = {"start": res.start, "tuned": res.gains}
     report = dict(
         controller=controller, method=method, steps=steps, batch=batch, vertices=kw.get("vertices", 0), seed=seed,
+        schedule=kw.get("schedule", 0), n_parameters=int(sum(np.size(a) for a in jax.tree_util.tree_leaves(res.start))),
         learning_rate=learning_rate, t_final=t_final, uncertainty=uncertainty.to_json(),
         start_gains=res.start.to_json(), tuned_gains=gains, eval_cost=dict(start=res.start_eval, tuned=res.best_eval),
         wall_s=res.wall_s, rollouts=res.rollouts(), warnings=res.warnings,

@@ -1,0 +1,78 @@
+"""Gain scheduling over the motion: a controller designed at K knot times, interpolated in time.
+
+    C(t) = (1 - w) C_k + w C_{k+1},    w = (t - t_k) / (t_{k+1} - t_k),  t_k <= t <= t_{k+1}
+
+for every designed array of the controller (PISMC's K, C (A_bar + B_bar K), gammas,
+boundary layer, ...; IJC's K), held at the end values outside [t_0, t_{K-1}]. With
+the surface weights c3 the same at every knot, PISMC's K and integral gain are
+linear in the characteristic-polynomial coefficients of its poles
+(`controller.place_poles`), so the interpolated design is the design for the
+interpolated coefficients. Designed like any controller (a batch of designs with a
+leading knot axis, e.g. `jax.vmap` of `PISMC.design`), stepped like any
+controller: the rollout asks `at(t)` for the gains in force.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from . import _checks
+from .controller import AbstractController
+
+
+def _inexact(a) -> bool:
+    return eqx.is_array(a) and jnp.issubdtype(a.dtype, jnp.inexact)
+
+
+class Scheduled(AbstractController):
+    """knots (K,) s, strictly increasing, K >= 2; designs: a controller whose array
+    leaves carry a leading knot axis (K): the design in force at each knot."""
+
+    knots: Float[Array, " k"]
+    designs: AbstractController
+    n_g: Float[Array, " n"]
+
+    def __init__(self, knots, designs: AbstractController):
+        knots = jnp.asarray(knots, dtype=float)
+        if knots.ndim != 1 or knots.shape[0] < 2:
+            raise ValueError(f"knots must be a 1-D array of at least 2 times (s), got shape {knots.shape}")
+        if _checks.is_concrete(knots) and not np.all(np.diff(np.asarray(knots)) > 0):
+            raise ValueError(f"knots must be strictly increasing times (s), got {np.asarray(knots).tolist()}")
+        if not isinstance(designs, AbstractController) or isinstance(designs, Scheduled):
+            raise TypeError(f"designs must be a (batched) controller, got {type(designs).__name__}")
+        for leaf in jax.tree_util.tree_leaves(eqx.filter(designs, _inexact)):
+            if leaf.shape[:1] != knots.shape:
+                raise ValueError(f"every array of designs must have a leading knot axis of {knots.shape[0]}, "
+                                 f"got one of shape {leaf.shape}")  # fmt: skip
+        self.knots, self.designs, self.n_g = knots, designs, designs.n_g[0]
+
+    @classmethod
+    def stack(cls, knots, controllers) -> "Scheduled":
+        """The schedule of a list of controllers of one kind, one per knot."""
+        if len(controllers) != len(knots):
+            raise ValueError(f"one controller per knot: {len(knots)} knots, {len(controllers)} controllers")
+        arrays, static = eqx.partition(controllers[0], _inexact)
+        stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[eqx.filter(c, _inexact) for c in controllers])
+        return cls(knots, eqx.combine(stacked, static))
+
+    def weights(self, t) -> Float[Array, " k"]:
+        """The knots' interpolation weights at t (two neighbours, summing to 1)."""
+        kn = self.knots
+        i = jnp.clip(jnp.searchsorted(kn, t, side="right") - 1, 0, kn.shape[0] - 2)
+        w = jnp.clip((t - kn[i]) / (kn[i + 1] - kn[i]), 0.0, 1.0)
+        idx = jnp.arange(kn.shape[0])
+        return jnp.where(idx == i, 1.0 - w, 0.0) + jnp.where(idx == i + 1, w, 0.0)
+
+    def at(self, t) -> AbstractController:
+        """The design in force at t: each array the weighted sum of its knots' values
+        (elementwise products, no gather: reverse mode needs no scatter per step)."""
+        w = self.weights(jnp.asarray(t, self.knots.dtype))
+        mix = lambda a: jnp.tensordot(w.astype(a.dtype), a, axes=1) if _inexact(a) else a
+        return jax.tree_util.tree_map(mix, self.designs)
+
+    def law(self, x, xd, jd, xi):
+        raise TypeError("a Scheduled controller's law depends on time: use controller.at(t).law(...)")
