@@ -86,30 +86,70 @@ def test_baselines_spend_their_budget_on_the_same_cost(plant0):
 
 
 def test_the_cost_gradient_matches_central_differences_on_every_tunable_parameter(plant0):
-    """Every raw gain of PISMC (poles, gammas, delta, c3; boundary layer, float64): reverse
-    mode through design + checkpointed rollout + CVaR cost against central differences
-    of the same cost, relative error below 1e-4 (h = 1e-3 in log units: below that the
-    difference is rounding, above it truncation)."""
+    """Every raw gain of PISMC (poles, gammas, delta, c3) at each of 2 knots of a gain
+    schedule (32 parameters; boundary layer, float64): reverse mode through design +
+    schedule + checkpointed rollout + CVaR cost against central differences of the same
+    cost, relative error below 1e-4 (h = 1e-3 in log units: below that the difference is
+    rounding, above it truncation). A constant schedule is the fixed gains' controller, so
+    by the chain rule the knots' gradients sum to the fixed gains' gradient: held to
+    central differences of the fixed-gains cost too."""
     from jax.flatten_util import ravel_pytree
 
     unc = Uncertainty.paper_default()
-    g0 = tuning.initial_gains("pismc", plant0, REF, tune_c3=True)
+    fixed = tuning.initial_gains("pismc", plant0, REF, tune_c3=True)
+    g0 = tuning.ScheduledGains.constant(fixed, (0.0, 0.2))
+    _same(g0.design(plant0, REF).at(0.13), fixed.design(plant0, REF))  # the fixed gains, at any time
     obj = tuning.make_objective(plant0, g0, REF, unc, t_final=0.2)
     draws = tuning.evaluation_draws(unc, plant0, 0, 2)
     (_, aux), grad = tuning.value_and_grad(obj, g0, draws)
     assert float(aux["terms"]["tracking"]) > 0
     flat, unravel = ravel_pytree(g0)
     g = np.asarray(ravel_pytree(grad)[0])
-    assert flat.shape == (16,)  # 9 poles, 3 gammas, delta, 3 surface weights
+    assert flat.shape == (32,)  # per knot: 9 poles, 3 gammas, delta, 3 surface weights
     h = 1e-3
     cost = lambda x: float(tuning.forward(obj, unravel(x), draws)[0])
     fd = np.array([(cost(flat.at[i].add(h)) - cost(flat.at[i].add(-h))) / (2 * h) for i in range(flat.size)])
     assert np.all(np.abs(g) > 0)
     np.testing.assert_allclose(g, fd, rtol=1e-4)
+    obj_fixed = tuning.make_objective(plant0, fixed, REF, unc, t_final=0.2)
+    flat_fixed, unravel_fixed = ravel_pytree(fixed)
+    cost_fixed = lambda x: float(tuning.forward(obj_fixed, unravel_fixed(x), draws)[0])
+    fd_fixed = np.array([(cost_fixed(flat_fixed.at[i].add(h)) - cost_fixed(flat_fixed.at[i].add(-h))) / (2 * h)
+                         for i in range(flat_fixed.size)])  # fmt: skip
+    summed = ravel_pytree(jax.tree_util.tree_map(lambda a: a.sum(0), grad.gains))[0]
+    np.testing.assert_allclose(summed, fd_fixed, rtol=1e-4)
     # the held-out assessment, one sample at a time, reduces to the same batch cost
-    a = tuning.assess(obj, g0, draws, chunk=1)
+    a = tuning.assess(obj_fixed, fixed, draws, chunk=1)
     assert a["n_samples"] == 2 and a["n_failed"] == 0
-    assert a["cost"] == pytest.approx(cost(flat), rel=1e-12)
+    assert a["cost"] == pytest.approx(cost_fixed(flat_fixed), rel=1e-12)
+    assert a["cost"] == pytest.approx(cost(flat), rel=1e-9)  # the schedule rounds (1 - w) a + w a
+    # the roughness prior: zero for a constant schedule, its weight x the squared knot-to-knot steps
+    bump = unravel(flat.at[9].add(0.3))  # the second knot's first pole (raw_poles[1, 0, 0]): a step of 0.3
+    assert float(g0.roughness()) == 0.0 and float(bump.roughness()) == pytest.approx(0.3**2, rel=1e-12)
+    rough = eqx.tree_at(lambda o: o.cost.roughness, obj, jnp.asarray(2.0))  # a traced weight: no recompile
+    added = float(tuning.forward(rough, bump, draws)[0]) - float(tuning.forward(obj, bump, draws)[0])
+    assert added == pytest.approx(2.0 * 0.3**2, rel=1e-9)
+
+
+def test_scheduled_gains_files(plant0):
+    """`--schedule K` starts at K evenly spaced knots from the fixed gains; a scheduled
+    gains file designs the same schedule, reads back as the same tunable gains, and is
+    refused when malformed."""
+    g0 = tuning.initial_gains("pismc", plant0, REF, schedule=3, t_final=0.2)
+    assert g0.knots == (0.0, 0.1, 0.2)
+    assert [a.shape for a in jax.tree_util.tree_leaves(g0)] == [(3, 3, 3), (3, 3), (3,)]
+    moved = jax.tree_util.tree_map(lambda a: a + 0.01 * jnp.sin(jnp.arange(a.size)).reshape(a.shape), g0)
+    file = gains.check(moved.to_json())
+    _same(gains.design("pismc", plant0, REF, file).designs, moved.design(plant0, REF).designs)
+    _same(tuning.initial_gains("pismc", plant0, REF, file), moved)
+    with pytest.raises(ValueError, match="strictly increasing"):
+        gains.check({**file, "knots": [0.0, 0.2, 0.1]})
+    with pytest.raises(ValueError, match="one value per knot"):
+        gains.check({**file, "gammas": [[1e3, 1e5, 1e5]] * 2})
+    with pytest.raises(ValueError, match="number of knots >= 2"):
+        tuning.initial_gains("pismc", plant0, REF, schedule=1)
+    with pytest.raises(ValueError, match="already scheduled"):
+        tuning.initial_gains("pismc", plant0, REF, file, schedule=3)
 
 
 def test_lbfgs_never_raises_the_batch_cost_and_counts_what_it_spends(plant0):
@@ -146,43 +186,3 @@ def test_smoothed_cvar_bounds_the_exact_one_and_has_a_weighted_mean_gradient():
             e = jnp.zeros_like(c).at[i].set(1e-6)
             np.testing.assert_allclose(g[i], (f(c + e) - f(c - e)) / 2e-6, rtol=1e-5, atol=1e-9)
 
-
-def test_scheduled_gains_gradient_roughness_and_gains_file(plant0):
-    """Gains scheduled over 3 knots (39 parameters): start equal to the fixed gains'
-    controller, the cost's gradient against central differences on every one, the
-    roughness prior, and the gains file designs the same schedule (and is refused when
-    malformed)."""
-    from jax.flatten_util import ravel_pytree
-
-    unc = Uncertainty.paper_default()
-    g0 = tuning.initial_gains("pismc", plant0, REF, schedule=3, t_final=0.2)
-    assert g0.knots == (0.0, 0.1, 0.2)
-    _same(g0.design(plant0, REF).at(0.13), jh.PISMC.design(plant0, REF))  # a constant start: the defaults
-    obj = tuning.make_objective(plant0, g0, REF, unc, t_final=0.2)
-    draws = tuning.evaluation_draws(unc, plant0, 0, 2)
-    (_, _), grad = tuning.value_and_grad(obj, g0, draws)
-    flat, unravel = ravel_pytree(g0)
-    g = np.asarray(ravel_pytree(grad)[0])
-    assert flat.shape == (39,)  # per knot: 9 poles, 3 gammas, delta
-    h = 1e-3
-    cost = lambda x: float(tuning.forward(obj, unravel(x), draws)[0])
-    fd = np.array([(cost(flat.at[i].add(h)) - cost(flat.at[i].add(-h))) / (2 * h) for i in range(flat.size)])
-    np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-6 * np.max(np.abs(fd)))
-    assert all(np.max(np.abs(grad.gains.raw_poles[k])) > 0 for k in range(3))  # every knot's design acts
-    # the roughness prior: zero for a constant schedule, its weight x the squared knot-to-knot steps
-    bump = unravel(flat.at[9].add(0.3))  # the middle knot's first pole (raw_poles[1, 0, 0]): two steps of 0.3
-    assert float(g0.roughness()) == 0.0 and float(bump.roughness()) == pytest.approx(2 * 0.3**2, rel=1e-12)
-    rough = eqx.tree_at(lambda o: o.cost.roughness, obj, jnp.asarray(2.0))  # a traced weight: no recompile
-    added = float(tuning.forward(rough, bump, draws)[0]) - float(tuning.forward(obj, bump, draws)[0])
-    assert added == pytest.approx(2.0 * 2 * 0.3**2, rel=1e-9)
-    moved = unravel(flat + 0.01 * jnp.sin(jnp.arange(flat.size)))
-    # the gains file: same design, read back as tunable gains, checked
-    file = gains.check(moved.to_json())
-    _same(gains.design("pismc", plant0, REF, file).designs, moved.design(plant0, REF).designs)
-    _same(tuning.initial_gains("pismc", plant0, REF, file), moved)
-    with pytest.raises(ValueError, match="strictly increasing"):
-        gains.check({**file, "knots": [0.0, 0.2, 0.1]})
-    with pytest.raises(ValueError, match="one value per knot"):
-        gains.check({**file, "gammas": [[1e3, 1e5, 1e5]] * 2})
-    with pytest.raises(ValueError, match="number of knots >= 2"):
-        tuning.initial_gains("pismc", plant0, REF, schedule=1)
