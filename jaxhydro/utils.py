@@ -40,3 +40,17 @@ def where(pred, a, b):
     if a.shape == b.shape == pred.shape and a.dtype == b.dtype:
         return jax.lax.select(pred, a, b)
     return jnp.where(pred, a, b)
+
+
+def batched_like(tree, inputs):
+    """`tree` plus a zero that depends on every floating leaf of `inputs`: the same values,
+    but under `jax.vmap` batched wherever any input is. A scan whose initial carry is
+    batched from the start is batched once; one whose carry only becomes batched inside
+    its body is batched twice (jax's fixpoint over the carry), and nested scans multiply
+    that: tracing a rollout took twice as long."""
+    leaves = [x for x in jax.tree_util.tree_leaves(inputs)
+              if isinstance(x, jax.core.Tracer) and jnp.issubdtype(x.dtype, jnp.inexact)]  # fmt: skip
+    if not leaves:  # nothing traced: nothing can be batched
+        return tree
+    zero = jax.lax.stop_gradient(sum(jnp.sum(jnp.where(jnp.isfinite(x), x, 0.0)) for x in leaves) * 0.0)
+    return jax.tree_util.tree_map(lambda a: a + zero.astype(jnp.result_type(a)), tree)

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 
 from ..kernels.plant import PlantKernel
 from ..plant import saturate
-from ..utils import where
+from ..utils import batched_like, where
 from .results import Acc, SimResult, Status, bookkeep, sample_check
 
 _map = jax.tree_util.tree_map
@@ -151,7 +151,8 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
     carry = (x, cstate, jnp.asarray(Status.FINISHED), t_final, Acc.zeros(tuple(x[0::3])))
     z = jnp.zeros((), dtype)
     blank = (z, (z,) * (3 * n), (z,) * n, (z,) * n, (z,) * n, jnp.zeros(n, dtype), (z,) * n)  # a record
-    carry, records = jax.lax.scan(block, carry + (blank,), jnp.arange(cfg.n_steps // cfg.save_every) * cfg.save_every)
+    carry = batched_like(carry + (blank,), (plant, controller, reference, x0))
+    carry, records = jax.lax.scan(block, carry, jnp.arange(cfg.n_steps // cfg.save_every) * cfg.save_every)
     x, cstate, status, t_stop, acc, _ = carry
     final, _, _, _, _, status, t_stop, acc = observe(cfg.n_steps, x, cstate, status, t_stop, acc)
     join = lambda a, b: jnp.concatenate([a, jnp.asarray(b)[None]])

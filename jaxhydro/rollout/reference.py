@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..plant import saturate
+from ..utils import batched_like
 from .results import Acc, SimResult, Status, bookkeep, sample_check
 
 
@@ -97,6 +98,7 @@ def simulate_reference(plant, controller, reference, x0, max_error, cfg, spec=No
     cstate = controller.init(jnp.zeros((), dtype), x0, reference)
     t_final = cfg.n_steps * dt
     carry = (x0, cstate, jnp.asarray(Status.FINISHED), t_final, Acc.zeros(jnp.zeros(plant.n_joints, dtype)))
+    carry = batched_like(carry, (plant, controller, reference, x0))
     n_blocks = cfg.n_steps // cfg.save_every
     carry, records = jax.lax.scan(block, carry, jnp.arange(n_blocks) * cfg.save_every)
     # the final sample at t_final: the state reached and the control it would command
