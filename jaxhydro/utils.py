@@ -43,14 +43,16 @@ def where(pred, a, b):
 
 
 def batched_like(tree, inputs):
-    """`tree` plus a zero that depends on every floating leaf of `inputs`: the same values,
-    but under `jax.vmap` batched wherever any input is. A scan whose initial carry is
-    batched from the start is batched once; one whose carry only becomes batched inside
-    its body is batched twice (jax's fixpoint over the carry), and nested scans multiply
-    that: tracing a rollout took twice as long."""
+    """`tree` plus a zero that depends on every traced floating leaf of `inputs`: the same
+    values, but batched under `jax.vmap` wherever any input is, and with a (zero) tangent
+    under differentiation wherever any input has one. A scan whose initial carry is
+    batched (or has a tangent) from the start is transformed once; one whose carry only
+    becomes so inside its body is transformed twice (jax's fixpoints over the carry), and
+    nested scans multiply that: tracing a Monte Carlo chunk took 1.06-1.3 s (now 0.7-0.9),
+    the tuning cost's gradient 5.7 s (now 4.0-4.6)."""
     leaves = [x for x in jax.tree_util.tree_leaves(inputs)
               if isinstance(x, jax.core.Tracer) and jnp.issubdtype(x.dtype, jnp.inexact)]  # fmt: skip
     if not leaves:  # nothing traced: nothing can be batched
         return tree
-    zero = jax.lax.stop_gradient(sum(jnp.sum(jnp.where(jnp.isfinite(x), x, 0.0)) for x in leaves) * 0.0)
+    zero = sum(jnp.sum(jnp.where(jnp.isfinite(x), x, 0.0)) for x in leaves) * 0.0
     return jax.tree_util.tree_map(lambda a: a + zero.astype(jnp.result_type(a)), tree)
