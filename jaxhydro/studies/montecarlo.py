@@ -243,10 +243,8 @@ def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n
         n_run = int(np.sum(multihost_utils.process_allgather(np.asarray(n_run))))  # also a barrier
     wall = time.perf_counter() - start
 
-    chunks = [in_memory[k] if k in in_memory else _load_chunk(_chunk_path(store, k)) for k in range(n_chunks)]
-    values = {n: np.concatenate([c[1][n] for c in chunks]) for n in chunks[0][1]}
-    per_ctrl = {name: {m: np.concatenate([c[2][name][m] for c in chunks]) for m in chunks[0][2][name]}
-                for name in controllers}  # fmt: skip
+    values, per_ctrl = _gather(n_samples, (in_memory.pop(k) if k in in_memory else _load_chunk(_chunk_path(store, k))
+                                           for k in range(n_chunks)))  # fmt: skip
     n_devices = len(devices or jax.local_devices()) * jax.process_count()
     summary = dict(
         n_samples=int(n_samples), seed=int(seed), chunk=int(chunk), t_final=float(t_final), dt=float(dt),
@@ -261,6 +259,24 @@ def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n
         tmp.write_text(json.dumps(summary, indent=1))
         os.replace(tmp, store / "summary.json")
     return MonteCarloResult(summary=summary, values=values, metrics=per_ctrl, t_envelope=t_env, out=store)
+
+
+def _gather(n_samples, chunks):
+    """The chunks' (indices, values, results) joined into per-sample arrays, one chunk read
+    at a time into arrays made once (no list of every chunk beside its concatenation:
+    the saved errors are most of a study's memory)."""
+    out = None
+    for idx, values, results in chunks:
+        if out is None:
+            alloc = lambda v: np.empty((n_samples,) + v.shape[1:], v.dtype)
+            out = ({n: alloc(v) for n, v in values.items()},
+                   {c: {n: alloc(v) for n, v in r.items()} for c, r in results.items()})  # fmt: skip
+        for n, v in values.items():
+            out[0][n][idx] = v
+        for c, r in results.items():
+            for n, v in r.items():
+                out[1][c][n][idx] = v
+    return out
 
 
 def _barrier(name):
@@ -316,10 +332,14 @@ def summarize(m: dict, values: dict) -> dict:
     return out
 
 
-def envelope(m: dict, quantiles=(0.05, 0.5, 0.95)) -> np.ndarray:
-    """(len(quantiles), S, N) quantiles of the tracking error over the finished samples."""
+def envelope(m: dict, quantiles=(0.05, 0.5, 0.95), block: int = 16) -> np.ndarray:
+    """(len(quantiles), S, N) quantiles of the tracking error over the finished samples,
+    `block` saved times at a time (its temporaries: samples x block x N, not the whole
+    samples x S x N error again)."""
     ok = m["status"] == Status.FINISHED
-    err = m["error"][ok].astype(float)
-    if not len(err):
-        return np.full((len(quantiles),) + m["error"].shape[1:], np.nan)
-    return np.quantile(err, quantiles, axis=0)
+    err = m["error"]
+    out = np.full((len(quantiles),) + err.shape[1:], np.nan)
+    if ok.any():
+        for s in range(0, err.shape[1], block):
+            out[:, s: s + block] = np.quantile(err[ok, s: s + block].astype(float), quantiles, axis=0)
+    return out
