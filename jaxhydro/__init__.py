@@ -34,6 +34,7 @@ from .switching import AbstractSwitching, BoundaryLayer, Tanh, UnitVector
 from .controller import AbstractController, ControlInfo, ControllerState
 from .pismc import PISMC
 from .ijc import IJC
+from .schedule import Scheduled
 from .rollout import RK4, SimResult, Status, Summary, simulate, simulate_batch
 from .studies import LogNormal, MonteCarloResult, Normal, Uncertainty, Uniform, monte_carlo
 
@@ -48,6 +49,7 @@ __all__ = [
     "IJC",
     "PISMC",
     "RK4",
+    "Scheduled",
     "SimResult",
     "Status",
     "Summary",
