@@ -55,7 +55,7 @@ class Scheduled(AbstractController):
         """The schedule of a list of controllers of one kind, one per knot."""
         if len(controllers) != len(knots):
             raise ValueError(f"one controller per knot: {len(knots)} knots, {len(controllers)} controllers")
-        arrays, static = eqx.partition(controllers[0], _inexact)
+        static = eqx.filter(controllers[0], _inexact, inverse=True)
         stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[eqx.filter(c, _inexact) for c in controllers])
         return cls(knots, eqx.combine(stacked, static))
 
