@@ -15,6 +15,7 @@ def _reproduce(args) -> int:
 
     try:
         given = gains_lib.load_by_controller(args.gains)
+        reproduce.check_gains(given)
     except ValueError as exc:
         print(f"jaxhydro reproduce: {exc}", file=sys.stderr)
         return 2

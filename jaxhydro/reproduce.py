@@ -43,6 +43,16 @@ def _f(x):
     return np.asarray(x).tolist()
 
 
+def check_gains(gains: dict) -> None:
+    """The study's gains are fixed gains: its certified gammas, unit-vector run and hitting
+    condition are those of one PISMC design, so a schedule (a gains file with "knots") is
+    refused."""
+    for name, g in (gains or {}).items():
+        if "knots" in g:
+            raise ValueError(f"the {name} gains are scheduled (they have 'knots'); the paper's study takes fixed "
+                             "gains (run a schedule with jaxhydro montecarlo --gains, or jh.simulate)")  # fmt: skip
+
+
 def run(out_dir="reproduce_out", log=print, gains: dict | None = None) -> dict:
     """Run the study, write figures and JSON into out_dir, return the report dict.
 
@@ -50,6 +60,7 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None) -> dict:
     out, the defaults of docs/model.md 5-6. The unit-vector run uses PISMC's poles and gammas.
     """
     gains = gains or {}
+    check_gains(gains)
     kw = {c: {k: v for k, v in gains.get(c, {}).items() if k != "controller"} for c in ("pismc", "ijc")}
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -4,7 +4,9 @@ import pathlib
 
 import pytest
 
+import jaxhydro as jh
 from jaxhydro import cli
+from jaxhydro.reproduce import PAPER_MOTION
 from jaxhydro.studies import gains
 
 
@@ -67,6 +69,16 @@ def test_montecarlo_bad_input_is_named(args, match, capsys, tmp_path):
     assert not (tmp_path / "mc" / "chunks").exists() or not any((tmp_path / "mc" / "chunks").iterdir())
 
 
+def test_reproduce_refuses_scheduled_gains_before_it_runs(tmp_path, capsys):
+    g = tmp_path / "gains.json"
+    g.write_text('{"controller": "pismc", "knots": [0, 3], "delta": [2e4, 3e4]}')
+    ref = jh.CycloidalReference(**PAPER_MOTION)
+    assert gains.design("pismc", jh.default_plant(), ref, gains.load(g)).knots.shape == (2,)  # a valid file
+    assert cli.main(["reproduce", "--gains", str(g), "--out", str(tmp_path / "r")]) == 2
+    assert "the pismc gains are scheduled" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
 def test_gains_file_for_a_controller_not_run(tmp_path, capsys):
     g = tmp_path / "gains.json"
     g.write_text('{"controller": "ijc", "poles": [-70, -87.5, -105]}')
@@ -89,12 +101,16 @@ def test_gains_file_for_a_controller_not_run(tmp_path, capsys):
         (["--controller", "pid"], "--controller must be one of"),
         (["--gains", "IJC"], "--gains is for 'ijc', not --controller 'pismc'"),
         (["--gains", "RHP"], "poles must be real and negative (rad/s)"),
+        (["--schedule", "1"], "--schedule must be 0 (fixed gains) or a number of knots >= 2"),
+        (["--roughness", "-1"], "--roughness must be a finite number >= 0"),
+        (["--gains", "SCHED", "--schedule", "3"], "already scheduled"),
     ],
 )
 def test_tune_bad_input_is_named_before_anything_compiles(args, match, capsys, tmp_path):
     (tmp_path / "IJC").write_text('{"controller": "ijc", "poles": [-70, -87.5, -105]}')
     (tmp_path / "RHP").write_text('{"controller": "pismc", "poles": [-80, -100, 5]}')
-    args = [str(tmp_path / a) if a in ("IJC", "RHP") else a for a in args]
+    (tmp_path / "SCHED").write_text('{"controller": "pismc", "knots": [0, 3], "delta": [2e4, 3e4]}')
+    args = [str(tmp_path / a) if a in ("IJC", "RHP", "SCHED") else a for a in args]
     assert cli.main(["tune", "--out", str(tmp_path / "t"), "--quiet"] + args) == 2
     assert match in capsys.readouterr().err
     assert not (tmp_path / "t").exists()
