@@ -320,9 +320,29 @@ def gradient(horizons, batch, repeats, budget_s, fresh, log, max_temp_gb=12.0):
 
 
 # --- Monte Carlo study, end to end ---------------------------------------------
+def _peak_rss_gb(proc, every_s=0.05):
+    """The child's peak resident memory (GB): /proc/PID/status VmHWM, polled until it exits
+    (None where /proc is not there). Not wait4's ru_maxrss: a forked child counts the
+    parent's resident pages at the fork, so after the gradient benchmark in the same
+    process a Monte Carlo child read 4.1 GB whatever it used."""
+    import os
+    import pathlib
+
+    status, peak = pathlib.Path(f"/proc/{proc.pid}/status"), None
+    # WNOWAIT: an exited child stays a zombie, for the caller's wait4 to collect
+    while os.waitid(os.P_PID, proc.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT) is None:
+        try:
+            hwm = next(line for line in status.read_text().splitlines() if line.startswith("VmHWM:"))
+            peak = max(peak or 0.0, int(hwm.split()[1]) / 2**20)
+        except (OSError, StopIteration, ValueError):
+            pass
+        time.sleep(every_s)
+    return peak
+
+
 def montecarlo(sizes, chunk, fresh, log, controllers="pismc"):
     """`jaxhydro montecarlo` (default uncertainty) as a user runs it: a fresh process per
-    size, no persistent XLA cache (compilation included), peak RSS from wait4."""
+    size, no persistent XLA cache (compilation included), peak RSS polled (`_peak_rss_gb`)."""
     import json
     import os
     import pathlib
@@ -346,6 +366,7 @@ def montecarlo(sizes, chunk, fresh, log, controllers="pismc"):
                    "--controllers", controllers, "--gradient-for", "none", "--quiet", "--out", tmp]  # fmt: skip
             start = time.perf_counter()
             proc = subprocess.Popen(cmd, env={**os.environ, "JAXHYDRO_XLA_CACHE": "0"}, stdout=subprocess.DEVNULL)
+            peak = _peak_rss_gb(proc)
             _, status, usage = os.wait4(proc.pid, 0)
             wall = time.perf_counter() - start
             if status:
@@ -354,7 +375,8 @@ def montecarlo(sizes, chunk, fresh, log, controllers="pismc"):
         c = summary["controllers"][controllers.split(",")[0]]
         case = dict(
             n_samples=n, study_wall_s=summary["wall_s"], process_wall_s=wall,
-            trajectories_per_s=summary["trajectories_per_s"], peak_rss_gb=usage.ru_maxrss / 2**20,
+            trajectories_per_s=summary["trajectories_per_s"],
+            peak_rss_gb=peak if peak is not None else usage.ru_maxrss / 2**20,
             devices=summary["devices"], worst_joint_max_error_rad=c["worst_joint_max_error_rad"],
             worst_joint_rms_error_rad=c["worst_joint_rms_error_rad"], n_chattering=c["n_chattering"],
             n_failed=c["n_failed"],
