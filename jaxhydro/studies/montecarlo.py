@@ -4,7 +4,8 @@ Every controller is designed once (by the caller) on the nominal plant; sample
 i draws its parameters from `uncertainty` (by index, so chunking does not
 change them), builds its plant and runs the same closed loop. Samples go in
 chunks of `chunk`: each chunk is one vmapped program, compiled once per
-controller and sharded over this process's local devices (`batch.run_batch`).
+controller (`batch.metrics_program`) and sharded over this process's local devices
+(`batch.run_batch`).
 With several processes (`jax.distributed`), process p takes chunks p, p + P,
 ... and process 0 writes the summary once all are done.
 
@@ -167,16 +168,16 @@ def _load_chunk(path):
         return z["indices"], values, results
 
 
-def run_chunk(rollouts, uncertainty, plant, key, indices, devices=None):
-    """Sample `indices`, reject the non-physical ones, run every controller's rollout.
-    Returns (values, {controller: metrics}) as NumPy arrays."""
+def run_chunk(programs, uncertainty, plant, key, indices, devices=None):
+    """Sample `indices`, reject the non-physical ones, run every controller's program
+    (`batch.metrics_program`). Returns (values, {controller: metrics}) as NumPy arrays."""
     values = uncertainty.sample(key, indices, plant)
     ok = uncertainty.physical(values)
     nominal = {n: np.broadcast_to(np.asarray(batch_lib.parameters.nominal(plant, n)), v.shape[1:]) for n, v in values.items()}
     safe = {n: np.where(ok.reshape((-1,) + (1,) * (v.ndim - 1)), v, nominal[n]) for n, v in values.items()}
     results = {}
-    for name, rollout in rollouts.items():
-        m = batch_lib.run_batch(rollout, safe, devices)
+    for name, program in programs.items():
+        m = batch_lib.run_batch(program, safe, devices)
         m["status"] = np.where(ok, m["status"], REJECTED)
         m["chattering"] = m["chattering"] & ok
         results[name] = m
@@ -217,6 +218,7 @@ def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n
     _barrier("store open")
 
     key = jax.random.PRNGKey(seed)
+    programs = {name: batch_lib.metrics_program(r) for name, r in rollouts.items()}
     n_chunks = -(-n_samples // chunk)
     mine = range(jax.process_index(), n_chunks, jax.process_count())
     done = {k for k in mine if store is not None and _chunk_path(store, k).exists()}
@@ -227,7 +229,7 @@ def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n
     for k in todo:
         lo, hi = k * chunk, min((k + 1) * chunk, n_samples)
         idx = np.arange(lo, lo + chunk)  # a full chunk (one compiled shape); the tail is dropped
-        values, results = run_chunk(rollouts, uncertainty, plant, key, idx, devices)
+        values, results = run_chunk(programs, uncertainty, plant, key, idx, devices)
         values = {n: v[: hi - lo] for n, v in values.items()}
         results = {c: {n: v[: hi - lo] for n, v in r.items()} for c, r in results.items()}
         if store is not None:
