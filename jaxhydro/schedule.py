@@ -28,6 +28,13 @@ def _inexact(a) -> bool:
     return eqx.is_array(a) and jnp.issubdtype(a.dtype, jnp.inexact)
 
 
+def check_knots(knots, where: str = "knots") -> None:
+    """Raise ValueError unless `knots` (concrete) are at least 2 finite, strictly increasing times (s)."""
+    k = np.asarray(knots, dtype=float)
+    if k.ndim != 1 or len(k) < 2 or not np.all(np.isfinite(k)) or not np.all(np.diff(k) > 0):
+        raise ValueError(f"{where} must be at least 2 finite, strictly increasing times (s), got {k.tolist()}")
+
+
 class Scheduled(AbstractController):
     """knots (K,) s, strictly increasing, K >= 2; designs: a controller whose array
     leaves carry a leading knot axis (K): the design in force at each knot."""
@@ -37,11 +44,9 @@ class Scheduled(AbstractController):
     n_g: Float[Array, " n"]
 
     def __init__(self, knots, designs: AbstractController):
+        if _checks.is_concrete(knots):
+            check_knots(knots)
         knots = jnp.asarray(knots, dtype=float)
-        if knots.ndim != 1 or knots.shape[0] < 2:
-            raise ValueError(f"knots must be a 1-D array of at least 2 times (s), got shape {knots.shape}")
-        if _checks.is_concrete(knots) and not np.all(np.diff(np.asarray(knots)) > 0):
-            raise ValueError(f"knots must be strictly increasing times (s), got {np.asarray(knots).tolist()}")
         if not isinstance(designs, AbstractController) or isinstance(designs, Scheduled):
             raise TypeError(f"designs must be a (batched) controller, got {type(designs).__name__}")
         for leaf in jax.tree_util.tree_leaves(eqx.filter(designs, _inexact)):

@@ -17,7 +17,7 @@ import numpy as np
 
 from ..ijc import IJC
 from ..pismc import PISMC
-from ..schedule import Scheduled
+from ..schedule import Scheduled, check_knots
 
 CONTROLLERS = {"pismc": PISMC, "ijc": IJC}
 GAIN_KEYS = {"pismc": ("poles", "gammas", "delta", "c3"), "ijc": ("poles",)}
@@ -53,9 +53,8 @@ def check(gains: dict, where: str = "gains") -> dict:
         raise ValueError(f"{where}: unknown key(s) {sorted(extra)} for {name}; allowed: "
                          f"{list(GAIN_KEYS[name]) + ['knots']}")  # fmt: skip
     if "knots" in gains:
+        check_knots(gains["knots"], f"{where}: 'knots'")
         knots = np.asarray(gains["knots"], dtype=float)
-        if knots.ndim != 1 or len(knots) < 2 or not np.all(np.isfinite(knots)) or not np.all(np.diff(knots) > 0):
-            raise ValueError(f"{where}: 'knots' must be at least 2 strictly increasing times (s), got {gains['knots']}")
         for key in set(gains) & set(GAIN_KEYS[name]):
             if np.shape(gains[key])[:1] != knots.shape:
                 raise ValueError(f"{where}: scheduled {key!r} must have one value per knot (leading axis "
@@ -73,9 +72,18 @@ def design(name: str, plant, reference, gains: dict | None = None):
         if gains["controller"] != name:
             raise ValueError(f"the gains are for {gains['controller']!r}, not {name!r}")
         kw = {k: v for k, v in gains.items() if k != "controller"}
-    knots = kw.pop("knots", None)
+    knots, sets = per_knot(kw)
     if knots is None:
         return CONTROLLERS[name].design(plant, reference, **kw)
-    per_knot = [{k: np.asarray(v)[i] for k, v in kw.items()} for i in range(len(knots))]
-    return Scheduled.stack(knots, [CONTROLLERS[name].design(plant, reference, **g) for g in per_knot])
+    return Scheduled.stack(knots, [CONTROLLERS[name].design(plant, reference, **g) for g in sets])
+
+
+def per_knot(gains: dict):
+    """(knots, [one gains dict per knot]) of gains (no 'controller' key) with "knots";
+    (None, None) for fixed gains."""
+    if "knots" not in gains:
+        return None, None
+    knots = [float(t) for t in gains["knots"]]
+    rest = {k: v for k, v in gains.items() if k != "knots"}
+    return knots, [{k: np.asarray(v)[i] for k, v in rest.items()} for i in range(len(knots))]
 

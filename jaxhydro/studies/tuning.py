@@ -59,6 +59,7 @@ from ..rollout import Status
 from ..schedule import Scheduled
 from . import batch as batch_lib
 from .batch import SampleRollout
+from .gains import per_knot
 
 
 # --- tunable gains -------------------------------------------------------------------
@@ -160,14 +161,13 @@ def initial_gains(name: str, plant, reference, gains: dict | None = None, tune_c
     if not isinstance(schedule, (int, np.integer)) or schedule < 0 or schedule == 1:
         raise ValueError(f"schedule must be 0 (fixed gains) or a number of knots >= 2, got {schedule!r}")
     kw = {k: v for k, v in (gains or {}).items() if k != "controller"}
-    knots = kw.pop("knots", None)
+    knots, per = per_knot(kw)
     if knots is not None:  # one gains set per knot
         if schedule:
             raise ValueError("the start gains are already scheduled (they have 'knots'): leave schedule at 0")
-        per_knot = [{k: np.asarray(v)[i] for k, v in kw.items()} for i in range(len(knots))]
         sets = [GAINS[name].from_values(plant.n_joints, tune_c3=tune_c3, plant=plant, reference=reference, **g)
-                for g in per_knot]  # fmt: skip
-        return ScheduledGains(jax.tree_util.tree_map(lambda *a: jnp.stack(a), *sets), tuple(map(float, knots)))
+                for g in per]  # fmt: skip
+        return ScheduledGains(jax.tree_util.tree_map(lambda *a: jnp.stack(a), *sets), tuple(knots))
     g = GAINS[name].from_values(plant.n_joints, tune_c3=tune_c3, plant=plant, reference=reference, **kw)
     return ScheduledGains.constant(g, np.linspace(0.0, t_final, schedule)) if schedule else g
 
