@@ -127,7 +127,8 @@ def test_rollout_vmaps_over_payloads(plant0, pismc):
 
 def test_gradient_matches_central_differences(plant10):
     """d(sum of RMS errors)/d(poles, gammas) through design + rollout, boundary layer:
-    reverse mode through the sqrt(n)-checkpointed loop against central differences,
+    reverse mode through the sqrt(n)-checkpointed loop against central differences (the
+    per-step rematerialised loop of checkpoint=False is held to them in test_tuning),
     and forward mode (jvp, which the RK4 written out allows) against both."""
 
     def loss(poles, log_gammas):

@@ -63,7 +63,11 @@ def _segment_length(count: int) -> int:
 
 
 def _run(step, carry, k_start, count: int, checkpoint: bool):
-    """`count` steps from index k_start, outputs dropped. With `checkpoint`: about
+    """`count` steps from index k_start, outputs dropped. Without `checkpoint`, reverse
+    mode stores each step's carry and recomputes the step (`jax.checkpoint`, nothing
+    saveable): ~140 B per sample and step instead of the ~4.5 KB of every intermediate,
+    and the backward pass is faster for it (batch 64, 1 s: 0.63 -> 0.35 s on one core;
+    the segments below 0.41 s). With `checkpoint`: about
     sqrt(count) rematerialised segments of about sqrt(count) steps, so reverse mode
     stores O(sqrt(count)) states (besides one per saved block, like the records). The
     segments tile the count exactly where a divisor allows (1000 = 40 x 25, 3000 =
@@ -72,7 +76,8 @@ def _run(step, carry, k_start, count: int, checkpoint: bool):
     twice and double the compile time."""
     run = lambda c, ks: jax.lax.scan(step, c, ks)[0]
     if not checkpoint:
-        return run(carry, k_start + jnp.arange(count))
+        remat = jax.checkpoint(step, policy=jax.checkpoint_policies.nothing_saveable)
+        return jax.lax.scan(remat, carry, k_start + jnp.arange(count))[0]
     if count < 4:  # short blocks (save_every < 4): each block one rematerialised unit
         return jax.checkpoint(run)(carry, k_start + jnp.arange(count))
     length = _segment_length(count)

@@ -316,11 +316,9 @@ def make_objective(plant, gains, reference, uncertainty, t_final=3.0, dt=1e-3, c
     kind of `gains` (the start), plants from `uncertainty` around the nominal `plant`; a
     batch that divides evenly, 8 or more samples per device, is split over `devices`
     (default: the local devices)."""
-    from .worstcase import _Hashable, _Values
+    from .worstcase import _Hashable, _Values, gradient_rollout
 
-    n_steps = int(round(t_final / dt))
-    ro = SampleRollout.build(plant, gains.design(plant, reference), reference, uncertainty, t_final, dt,
-                             save_every=n_steps, checkpoint=True)  # fmt: skip
+    ro = gradient_rollout(plant, gains.design(plant, reference), reference, uncertainty, t_final, dt)
     return Objective(ro, reference, plant, _Values(_Hashable(uncertainty), plant), cost if cost is not None else Cost(),
                      float(t_final), jnp.linspace(0.0, t_final, 61),
                      Mesh(np.array(devices or jax.local_devices()), ("batch",)))  # fmt: skip

@@ -1,7 +1,7 @@
 """The worst plant by gradient, and the sensitivity of the mean error to each parameter.
 
-Both differentiate the closed loop (reverse mode, checkpointed: memory
-sublinear in the horizon) with respect to the uncertain parameters, expressed
+Both differentiate the closed loop (reverse mode, each step rematerialised:
+`gradient_rollout`) with respect to the uncertain parameters, expressed
 in their distributions' own variables (`Uncertainty.draws`: a factor where
 relative). One compiled function serves both (`errors_and_gradients`: the
 worst-joint max and RMS errors of each sample and their gradients), so a study
@@ -34,11 +34,18 @@ from .batch import SampleRollout
 OBJECTIVES = ("max", "rms")  # index 0 and 1 of errors_and_gradients' outputs
 
 
+SEGMENTS_FROM_STEPS = 20_000  # horizons (in control periods) whose gradients run in sqrt(n) segments
+
+
 def gradient_rollout(plant, controller, reference, uncertainty, t_final=3.0, dt=1e-3) -> SampleRollout:
-    """A `SampleRollout` for gradients: checkpointed, nothing saved along the way."""
+    """A `SampleRollout` for gradients, nothing saved along the way. Reverse mode keeps
+    each step's carry (~140 B per sample and step: 27 MB for 64 samples over 3 s) and
+    recomputes the step, the fastest backward pass; from SEGMENTS_FROM_STEPS periods on it
+    runs in sqrt(n) rematerialised segments instead (`simulate(checkpoint=True)`), memory
+    sublinear in the horizon at ~1.3x the time."""
     n_steps = int(round(t_final / dt))
     return SampleRollout.build(plant, controller, reference, uncertainty, t_final, dt, save_every=n_steps,
-                               checkpoint=True)  # fmt: skip
+                               checkpoint=n_steps >= SEGMENTS_FROM_STEPS)  # fmt: skip
 
 
 @eqx.filter_jit
