@@ -1,8 +1,9 @@
 """python -m benchmarks [NAMES...] [options]: run the benchmark suite.
 
-NAMES: throughput, breakdown, baselines, roofline, gradient, montecarlo
-(default: all but baselines and montecarlo, in that order; the baselines take
-about 20 minutes, montecarlo (jaxhydro montecarlo end to end) about 3).
+NAMES: throughput, breakdown, baselines, roofline, gradient, tuning_step, montecarlo
+(default: all but baselines, tuning_step and montecarlo, in that order; the baselines
+take about 20 minutes, montecarlo (jaxhydro montecarlo end to end) about 3,
+tuning_step (a step of jaxhydro tune, both reverse-mode schemes) about 3).
 
 The suite runs with one XLA host device per CPU core (it sets
 XLA_FLAGS=--xla_force_host_platform_device_count=<cores> unless XLA_FLAGS is
@@ -17,7 +18,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-NAMES = ("throughput", "breakdown", "baselines", "roofline", "gradient", "montecarlo")
+NAMES = ("throughput", "breakdown", "baselines", "roofline", "gradient", "tuning_step", "montecarlo")
 DEFAULT = ("throughput", "breakdown", "roofline", "gradient")
 
 
@@ -29,7 +30,7 @@ def parse(argv):
     p.add_argument("--breakdown-batch", type=int, default=1024, help="batch of the per-component timing (default: %(default)s)")
     p.add_argument("--baseline-batches", default="16,256", help="NumPy baseline batch sizes (default: %(default)s)")
     p.add_argument("--horizons", default="1,3,10", help="gradient horizons in s (default: %(default)s)")
-    p.add_argument("--grad-batch", type=int, default=64, help="batch of the gradient benchmark (default: %(default)s)")
+    p.add_argument("--grad-batch", type=int, default=64, help="batch of the gradient and tuning_step benchmarks (default: %(default)s)")
     p.add_argument("--roofline-batch", type=int, default=4096, help="batch whose throughput the roofline uses (default: %(default)s)")
     p.add_argument("--mc-samples", default="2048,10000,20000", help="Monte Carlo study sizes (default: %(default)s)")
     p.add_argument("--mc-chunk", type=int, default=2048, help="Monte Carlo chunk (default: %(default)s)")
@@ -100,6 +101,8 @@ def main(argv=None) -> int:
             results[name] = suite.roofline(args.roofline_batch, args.fresh, log, results.get("throughput"))
         elif name == "gradient":
             results[name] = suite.gradient(args.horizons, args.grad_batch, args.repeats, args.budget, args.fresh, log)
+        elif name == "tuning_step":
+            results[name] = suite.tuning_step(args.grad_batch, args.repeats, args.budget, args.fresh, log)
         elif name == "montecarlo":
             results[name] = suite.montecarlo(args.mc_samples, args.mc_chunk, args.fresh, log)
     print(report.table())

@@ -73,6 +73,25 @@ def time_jax(fn, *args, repeats: int = 3, budget_s: float = 60.0) -> dict:
     return dict(compile_s=compile_s, **stats(times)), out, compiled
 
 
+def time_interleaved(compiled: dict, *args, repeats: int = 3, budget_s: float = 60.0) -> dict:
+    """Time already compiled functions (name -> compiled) on `args` in alternation, one
+    warm-up each, then `repeats` rounds (fewer if a round takes over budget_s / repeats):
+    the VM's speed drifts by tens of percent within minutes, and a drift then shifts
+    every function alike instead of one of a pair. Returns name -> `stats`."""
+    for fn in compiled.values():
+        jax.block_until_ready(fn(*args))
+    times = {name: [] for name in compiled}
+    t_start = time.perf_counter()
+    while not times or min(map(len, times.values())) < repeats:
+        for name, fn in compiled.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            times[name].append(time.perf_counter() - t0)
+        if time.perf_counter() - t_start > budget_s:
+            break
+    return {name: stats(t) for name, t in times.items()}
+
+
 def time_python(fn, repeats: int = 3, budget_s: float = 60.0) -> dict:
     times = []
     t_start = time.perf_counter()

@@ -35,8 +35,16 @@ def table() -> str:
     if gr.get("cases"):
         lines += ["", f"gradient of a batch cost (batch {next(iter(gr['cases'].values()))['batch']}):"]
         for k, c in gr["cases"].items():
-            extra = c.get("skipped") or f"grad {c['gradient']['median_s']:.2f} s, forward {c['forward']['median_s']:.2f} s, ratio {c['ratio']:.2f}"
+            extra = c.get("skipped") or (f"grad {c['gradient']['median_s']:.2f} s, forward {c['forward']['median_s']:.2f} s, ratio {c['ratio']:.2f}"
+                                            + (f" (of minima {c['ratio_of_minima']:.2f})" if "ratio_of_minima" in c else ""))
             lines.append(f"  {k:<18} peak {c['peak_memory_gb_xla']:.2f} GB   {extra}")
+    ts = common.load("tuning_step")
+    for k, c in ts.get("cases", {}).items():
+        lines += ["", f"one step of jaxhydro tune ({k}, {c['devices']} devices), value+grad / forward:"]
+        for scheme in ("segments", "per_step"):
+            g = c["times"][f"{scheme}/gradient"]
+            lines.append(f"  {scheme:<10} {g['median_s']:.3f} s, ratio {c[scheme + '_ratio']:.2f} "
+                         f"(of minima {c[scheme + '_ratio_of_minima']:.2f})")  # fmt: skip
     return "\n".join(lines)
 
 

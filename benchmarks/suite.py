@@ -309,13 +309,66 @@ def gradient(horizons, batch, repeats, budget_s, fresh, log, max_temp_gb=12.0):
             if temp_gb > max_temp_gb:
                 case["skipped"] = f"needs {temp_gb:.1f} GB > {max_temp_gb} GB allowed here"
             else:
-                g_t, _, _ = common.time_jax(grad_fn, theta0, xs, repeats=repeats, budget_s=budget_s)
-                f_t, _, _ = common.time_jax(cost, theta0, xs, repeats=repeats, budget_s=budget_s)
-                case.update(gradient=g_t, forward=f_t, ratio=g_t["median_s"] / f_t["median_s"])
+                t0 = time.perf_counter()
+                forward = jax.jit(cost).lower(theta0, xs).compile()
+                f_compile = time.perf_counter() - t0
+                t = common.time_interleaved(dict(gradient=compiled, forward=forward), theta0, xs,
+                                            repeats=repeats, budget_s=budget_s)  # fmt: skip
+                g_t, f_t = t["gradient"], dict(compile_s=f_compile, **t["forward"])
+                case.update(gradient=g_t, forward=f_t, ratio=g_t["median_s"] / f_t["median_s"],
+                            ratio_of_minima=g_t["min_s"] / f_t["min_s"])  # fmt: skip
             res["cases"][key] = case
             common.save(name, res)
-            msg = case.get("skipped") or f"grad/forward {case['ratio']:.2f}"
+            msg = case.get("skipped") or f"grad/forward {case['ratio']:.2f} (of minima {case['ratio_of_minima']:.2f})"
             log(f"  gradient {key}: {msg}, peak memory {temp_gb:.3f} GB, gradient compile {grad_compile:.1f} s")
+    return res
+
+
+def tuning_step(batch, repeats, budget_s, fresh, log, t_final=T_FINAL):
+    """One step of `jaxhydro tune` as it runs: `tuning.value_and_grad` of the default
+    objective (PISMC's 13 fixed gains, paper's uncertainty, batch sharded over the local
+    devices) against `tuning.forward` of the same batch, for each reverse-mode scheme of
+    the loop: sqrt(n) segments (`checkpoint=True`) and per-step rematerialisation (what
+    tuning uses below `worstcase.SEGMENTS_FROM_STEPS` periods). The first call of each
+    (trace + compile + run) is timed apart; then the four programs run in alternation."""
+    from jaxhydro.reproduce import PAPER_MOTION
+    from jaxhydro.studies import Uncertainty, tuning, worstcase
+
+    name = "tuning_step"
+    res = {} if fresh else common.load(name)
+    res["machine"] = common.machine()
+    res.setdefault("cases", {})
+    key = f"{t_final:g}s/batch{batch}"
+    if key in res["cases"]:
+        log(f"  tuning step {key}: done before, kept")
+        return res
+    ref, plant, unc = jh.CycloidalReference(**PAPER_MOTION), jh.default_plant(), Uncertainty.paper_default()
+    g0 = tuning.initial_gains("pismc", plant, ref)
+    draws = tuning.evaluation_draws(unc, plant, 0, batch)
+    programs, first = {}, {}
+    default = worstcase.SEGMENTS_FROM_STEPS
+    for scheme, from_steps in (("segments", 0), ("per_step", None)):
+        worstcase.SEGMENTS_FROM_STEPS = default if from_steps is None else from_steps
+        try:
+            obj = tuning.make_objective(plant, g0, ref, unc, t_final=t_final)
+        finally:
+            worstcase.SEGMENTS_FROM_STEPS = default
+        for kind, fn in (("gradient", tuning.value_and_grad), ("forward", tuning.forward)):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(obj, g0, draws))
+            first[f"{scheme}/{kind}"] = time.perf_counter() - t0
+            programs[f"{scheme}/{kind}"] = lambda *a, fn=fn, obj=obj: fn(obj, *a)
+    t = common.time_interleaved(programs, g0, draws, repeats=repeats, budget_s=budget_s)
+    case = dict(batch=batch, t_final_s=t_final, devices=jax.device_count(), first_call_s=first, times=t)
+    for scheme in ("segments", "per_step"):
+        g, f = t[f"{scheme}/gradient"], t[f"{scheme}/forward"]
+        case[f"{scheme}_ratio"] = g["median_s"] / f["median_s"]
+        case[f"{scheme}_ratio_of_minima"] = g["min_s"] / f["min_s"]
+        log(f"  tuning step {key} {scheme}: value+grad {g['median_s']:.3f} s (min {g['min_s']:.3f}), forward "
+            f"{f['median_s']:.3f} s, ratio {case[scheme + '_ratio']:.2f} (of minima {case[scheme + '_ratio_of_minima']:.2f}), "
+            f"first call {first[scheme + '/gradient']:.1f} s")  # fmt: skip
+    res["cases"][key] = case
+    common.save(name, res)
     return res
 
 
