@@ -114,6 +114,15 @@ def breakdown(batch, log, periods=200):
             return jax.lax.scan(lambda c, k: (body(kern, c, k), None), x, jnp.arange(periods))[0]
         return jax.vmap(per_sample)
 
+    def with_vjp(body):
+        """body, then its vector-Jacobian product with respect to the state (what reverse
+        mode runs per part), fed back into the carry so that neither is dead code."""
+        def both(kern, x, k):
+            out, pullback = jax.vjp(lambda y: body(kern, y, k), x)
+            (ct,) = pullback(tuple(1e-12 * a for a in out))
+            return tuple(a + 1e-12 * b for a, b in zip(out, ct))
+        return both
+
     def rhs(kern, x, k):
         return tuple(a + 1e-9 * b for a, b in zip(x, kern.rhs(x, u0)))
 
@@ -131,11 +140,14 @@ def breakdown(batch, log, periods=200):
     def reference_table(xi):  # once per rollout: the whole horizon
         return jax.vmap(lambda t: ctrl.desired(t, ref))(ts)
 
-    res = dict(machine=common.machine(), batch=batch, dtype="float64", parts_us_per_sample={})
-    for part, fn in (("rhs (one RK4 stage)", looped(rhs)), ("arm terms T, h, M, P_L", looped(arm_terms)),
-                     ("controller step (PISMC)", looped(controller))):  # fmt: skip
-        timing, _, _ = common.time_jax(fn, xs, repeats=3)
-        res["parts_us_per_sample"][part] = timing["median_s"] / periods / batch * 1e6
+    res = dict(machine=common.machine(), batch=batch, dtype="float64", parts_us_per_sample={},
+               vjp_over_forward={})  # fmt: skip
+    for part, body in (("rhs (one RK4 stage)", rhs), ("arm terms T, h, M, P_L", arm_terms),
+                       ("controller step (PISMC)", controller)):  # fmt: skip
+        t = common.time_interleaved(dict(forward=jax.jit(looped(body)), vjp=jax.jit(looped(with_vjp(body)))), xs,
+                                    repeats=3)  # fmt: skip
+        res["parts_us_per_sample"][part] = t["forward"]["median_s"] / periods / batch * 1e6
+        res["vjp_over_forward"][part] = t["vjp"]["median_s"] / t["forward"]["median_s"]
     timing, _, _ = common.time_jax(reference_table, xs[:1], repeats=3)
     res["parts_us_per_sample"]["reference table (per rollout, per period)"] = timing["median_s"] / N_STEPS * 1e6
     tp = common.load("throughput").get("cases", {}).get(f"float64/1dev/{batch}")
@@ -143,7 +155,8 @@ def breakdown(batch, log, periods=200):
         res["parts_us_per_sample"]["whole period (throughput, 1 device)"] = 1e6 / tp["sample_steps_per_s"]
     common.save("breakdown", res)
     for part, us in res["parts_us_per_sample"].items():
-        log(f"  {part}: {us:.3f} us per sample")
+        vjp = res["vjp_over_forward"].get(part)
+        log(f"  {part}: {us:.3f} us per sample" + (f"; with its VJP {vjp:.1f}x" if vjp else ""))
     return res
 
 
