@@ -82,7 +82,7 @@ def time_interleaved(compiled: dict, *args, repeats: int = 3, budget_s: float = 
         jax.block_until_ready(fn(*args))
     times = {name: [] for name in compiled}
     t_start = time.perf_counter()
-    while not times or min(map(len, times.values())) < repeats:
+    while min(map(len, times.values())) < repeats:
         for name, fn in compiled.items():
             t0 = time.perf_counter()
             jax.block_until_ready(fn(*args))

@@ -345,7 +345,7 @@ def tuning_step(batch, repeats, budget_s, fresh, log, t_final=T_FINAL):
     tuning uses below `worstcase.SEGMENTS_FROM_STEPS` periods). The first call of each
     (trace + compile + run) is timed apart; then the four programs run in alternation."""
     from jaxhydro.reproduce import PAPER_MOTION
-    from jaxhydro.studies import Uncertainty, tuning, worstcase
+    from jaxhydro.studies import Uncertainty, tuning
 
     name = "tuning_step"
     res = {} if fresh else common.load(name)
@@ -359,13 +359,8 @@ def tuning_step(batch, repeats, budget_s, fresh, log, t_final=T_FINAL):
     g0 = tuning.initial_gains("pismc", plant, ref)
     draws = tuning.evaluation_draws(unc, plant, 0, batch)
     programs, first = {}, {}
-    default = worstcase.SEGMENTS_FROM_STEPS
-    for scheme, from_steps in (("segments", 0), ("per_step", None)):
-        worstcase.SEGMENTS_FROM_STEPS = default if from_steps is None else from_steps
-        try:
-            obj = tuning.make_objective(plant, g0, ref, unc, t_final=t_final)
-        finally:
-            worstcase.SEGMENTS_FROM_STEPS = default
+    for scheme, checkpoint in (("segments", True), ("per_step", False)):
+        obj = tuning.make_objective(plant, g0, ref, unc, t_final=t_final, checkpoint=checkpoint)
         for kind, fn in (("gradient", tuning.value_and_grad), ("forward", tuning.forward)):
             t0 = time.perf_counter()
             jax.block_until_ready(fn(obj, g0, draws))

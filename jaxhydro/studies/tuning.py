@@ -311,14 +311,15 @@ class Objective(eqx.Module):
 
 
 def make_objective(plant, gains, reference, uncertainty, t_final=3.0, dt=1e-3, cost: Cost | None = None,
-                   devices=None) -> Objective:  # fmt: skip
+                   devices=None, checkpoint: bool | None = None) -> Objective:  # fmt: skip
     """The batch cost `objective(gains, draws) -> (cost, aux)` of `tune`, for gains of the
     kind of `gains` (the start), plants from `uncertainty` around the nominal `plant`; a
     batch that divides evenly, 8 or more samples per device, is split over `devices`
-    (default: the local devices)."""
+    (default: the local devices). `checkpoint`: the reverse-mode scheme of the loop
+    (`worstcase.gradient_rollout`; None: chosen by the horizon)."""
     from .worstcase import _Hashable, _Values, gradient_rollout
 
-    ro = gradient_rollout(plant, gains.design(plant, reference), reference, uncertainty, t_final, dt)
+    ro = gradient_rollout(plant, gains.design(plant, reference), reference, uncertainty, t_final, dt, checkpoint)
     return Objective(ro, reference, plant, _Values(_Hashable(uncertainty), plant), cost if cost is not None else Cost(),
                      float(t_final), jnp.linspace(0.0, t_final, 61),
                      Mesh(np.array(devices or jax.local_devices()), ("batch",)))  # fmt: skip

@@ -37,15 +37,18 @@ OBJECTIVES = ("max", "rms")  # index 0 and 1 of errors_and_gradients' outputs
 SEGMENTS_FROM_STEPS = 20_000  # horizons (in control periods) whose gradients run in sqrt(n) segments
 
 
-def gradient_rollout(plant, controller, reference, uncertainty, t_final=3.0, dt=1e-3) -> SampleRollout:
+def gradient_rollout(plant, controller, reference, uncertainty, t_final=3.0, dt=1e-3,
+                     checkpoint: bool | None = None) -> SampleRollout:  # fmt: skip
     """A `SampleRollout` for gradients, nothing saved along the way. Reverse mode keeps
     each step's carry (~140 B per sample and step: 27 MB for 64 samples over 3 s) and
-    recomputes the step, the fastest backward pass; from SEGMENTS_FROM_STEPS periods on it
-    runs in sqrt(n) rematerialised segments instead (`simulate(checkpoint=True)`), memory
-    sublinear in the horizon at ~1.3x the time."""
+    recomputes the step, the fastest backward pass; with `checkpoint` it runs in sqrt(n)
+    rematerialised segments instead (`simulate(checkpoint=True)`), memory sublinear in
+    the horizon at ~1.3x the time. None: segments from SEGMENTS_FROM_STEPS periods on."""
     n_steps = int(round(t_final / dt))
+    if checkpoint is None:
+        checkpoint = n_steps >= SEGMENTS_FROM_STEPS
     return SampleRollout.build(plant, controller, reference, uncertainty, t_final, dt, save_every=n_steps,
-                               checkpoint=n_steps >= SEGMENTS_FROM_STEPS)  # fmt: skip
+                               checkpoint=checkpoint)  # fmt: skip
 
 
 @eqx.filter_jit
