@@ -3,13 +3,17 @@ starts its CPU backend (XLA reads XLA_FLAGS once, when the first computation run
 
 * One host device per CPU core, so that batches shard over every core.
 * `fast_compile`: XLA's classic CPU loop emitters instead of its fusion emitters
-  (``--xla_cpu_use_fusion_emitters=false``). Measured on the 2-core machine: programs
-  compile 30-50 % faster (a tuning gradient 17 s -> 9 s, `jaxhydro reproduce` 37 s -> 28 s)
-  but the rollout runs 10-15 % slower and its gradient up to 2x slower, and results agree
-  to rounding (1e-13 on reproduce's metrics). So it serves compile-bound work only:
-  `jaxhydro reproduce` and the test suite; the studies keep XLA's defaults.
+  (``--xla_cpu_use_fusion_emitters=false``), and LLVM's optimisation level 0 for the
+  machine code (``--xla_backend_optimization_level=0``). Measured on the 2-core machine:
+  the emitters make programs compile 30-50 % faster (a tuning gradient 17 s -> 9 s,
+  `jaxhydro reproduce` 37 s -> 28 s), the optimisation level another 20-30 % (a tuning
+  value-and-gradient 16.4 s -> 13.2 s, a forward rollout 4.4 s -> 3.0 s, reproduce
+  19.3 s -> 16.5 s), but the rollout runs 10-15 % slower and its gradient up to 2x
+  slower, and results agree to rounding (5e-12 on reproduce's boundary-layer metrics).
+  So it serves compile-bound work only: `jaxhydro reproduce` and the test suite; the
+  studies keep XLA's defaults.
 
-An unknown flag in XLA_FLAGS is fatal to XLA, so the emitter flag is only passed on
+An unknown flag in XLA_FLAGS is fatal to XLA, so these flags are only passed on
 the jaxlib releases it was checked on (`FAST_COMPILE_JAXLIB`); elsewhere `fast_compile`
 does nothing.
 """
@@ -19,8 +23,8 @@ from __future__ import annotations
 import os
 from importlib import metadata
 
-FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
-FAST_COMPILE_JAXLIB = ("0.10.",)  # release prefixes on which XLA takes FAST_COMPILE_FLAG
+FAST_COMPILE_FLAGS = ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=0")
+FAST_COMPILE_JAXLIB = ("0.10.",)  # release prefixes on which XLA takes FAST_COMPILE_FLAGS
 
 
 def _jaxlib_version() -> str:
@@ -34,7 +38,7 @@ def default_flags(devices: int | None = None, fast_compile: bool = False) -> str
     """XLA_FLAGS for `devices` host devices (default: one per core)."""
     flags = [f"--xla_force_host_platform_device_count={devices or os.cpu_count() or 1}"]
     if fast_compile and _jaxlib_version().startswith(FAST_COMPILE_JAXLIB):
-        flags.append(FAST_COMPILE_FLAG)
+        flags.extend(FAST_COMPILE_FLAGS)
     return " ".join(flags)
 
 

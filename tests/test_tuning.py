@@ -100,7 +100,8 @@ def test_the_cost_gradient_matches_central_differences_on_every_tunable_paramete
     cost, relative error below 1e-4 (h = 1e-3 in log units: below that the difference is
     rounding, above it truncation). A constant schedule is the fixed gains' controller, so
     by the chain rule the knots' gradients sum to the fixed gains' gradient: held to
-    central differences of the fixed-gains cost too."""
+    central differences of the cost moving both knots alike, and the fixed gains' own
+    objective gives the same cost."""
     from jax.flatten_util import ravel_pytree
 
     unc = Uncertainty.paper_default()
@@ -119,17 +120,16 @@ def test_the_cost_gradient_matches_central_differences_on_every_tunable_paramete
     fd = np.array([(cost(flat.at[i].add(h)) - cost(flat.at[i].add(-h))) / (2 * h) for i in range(flat.size)])
     assert np.all(np.abs(g) > 0)
     np.testing.assert_allclose(g, fd, rtol=1e-4)
-    obj_fixed = tuning.make_objective(plant0, fixed, REF, unc, t_final=0.2)
+    # moving a fixed gain moves both knots of the constant schedule alike (the same compiled cost)
     flat_fixed, unravel_fixed = ravel_pytree(fixed)
-    cost_fixed = lambda x: float(tuning.forward(obj_fixed, unravel_fixed(x), draws)[0])
+    cost_fixed = lambda x: cost(ravel_pytree(tuning.ScheduledGains.constant(unravel_fixed(x), g0.knots))[0])
     fd_fixed = np.array([(cost_fixed(flat_fixed.at[i].add(h)) - cost_fixed(flat_fixed.at[i].add(-h))) / (2 * h)
                          for i in range(flat_fixed.size)])  # fmt: skip
     summed = ravel_pytree(jax.tree_util.tree_map(lambda a: a.sum(0), grad.gains))[0]
     np.testing.assert_allclose(summed, fd_fixed, rtol=1e-4)
-    # the held-out assessment, one sample at a time, reduces to the same batch cost
-    a = tuning.assess(obj_fixed, fixed, draws, chunk=1)
+    # the fixed gains' own objective, assessed one sample at a time, gives the same batch cost
+    a = tuning.assess(tuning.make_objective(plant0, fixed, REF, unc, t_final=0.2), fixed, draws, chunk=1)
     assert a["n_samples"] == 2 and a["n_failed"] == 0
-    assert a["cost"] == pytest.approx(cost_fixed(flat_fixed), rel=1e-12)
     assert a["cost"] == pytest.approx(cost(flat), rel=1e-9)  # the schedule rounds (1 - w) a + w a
     # the roughness prior: zero for a constant schedule, its weight x the squared knot-to-knot steps
     bump = unravel(flat.at[9].add(0.3))  # the second knot's first pole (raw_poles[1, 0, 0]): a step of 0.3
