@@ -4,10 +4,11 @@
   unless the caller chose otherwise.
 * One host device per CPU core (unless XLA_FLAGS is set), as the CLI and the notebooks
   start XLA, so tests run the sharded programs users run and compile the same programs
-  the notebooks do; and XLA's faster-compiling CPU emitters (`jaxhydro._xla`, jaxlib
-  0.10): the suite is compile-bound, and its wall time falls by a quarter (4:48 -> 3:35
-  on 2 cores). The programs are the same; their machine code differs, results only by
-  rounding. Set XLA_FLAGS (e.g. to just the device count) to test XLA's default emitters.
+  the notebooks do; and XLA's faster-compiling CPU code (`jaxhydro._xla`, jaxlib 0.10:
+  classic emitters, LLVM optimisation level 0): the suite is compile-bound, and its
+  wall time falls by a quarter for each (emitters 4:48 -> 3:35 on 2 cores; optimisation
+  level 4:42 -> 3:40). The programs are the same; their machine code differs, results
+  only by rounding. Set XLA_FLAGS (e.g. to just the device count) to test XLA's defaults.
 * One persistent XLA compilation cache for the whole run: a fresh temporary folder made
   by the pytest process and inherited (an environment variable) by the xdist workers
   and the notebooks' kernels, so a program compiled by one of them (the same rollout
