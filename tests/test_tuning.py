@@ -16,11 +16,6 @@ KW = dict(batch=2, t_final=0.2,  # notebook 03's small sizes: it loads these pro
           eval_every=2, check_every=1, progress=False, log=lambda *_: None)
 
 
-# tests of the fixed-gains cost at KW's sizes run on one xdist worker (pyproject: --dist
-# loadgroup), so its value-and-gradient program is traced and compiled once, not per worker
-SHARED = pytest.mark.xdist_group("fixed-gains-objective")
-
-
 def _same(a, b):
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
         np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12 * float(np.max(np.abs(y))))
@@ -52,7 +47,6 @@ def test_margin_predicts_the_chattering_boundary(plant0, plant10):
     np.testing.assert_allclose(float(on_arrays), m[1e5], rtol=1e-10)
 
 
-@SHARED
 def test_tune_never_returns_worse_than_its_start_and_resumes(plant0, tmp_path):
     unc = Uncertainty.paper_default()
     full = tuning.tune(plant0, "pismc", REF, unc, steps=4, out=tmp_path / "a", **KW)
@@ -66,7 +60,6 @@ def test_tune_never_returns_worse_than_its_start_and_resumes(plant0, tmp_path):
     assert resumed.gains.to_json() == full.gains.to_json()
 
 
-@SHARED
 def test_non_finite_steps_are_rejected_and_the_start_kept(plant0):
     # every sample fails (supply pressure far below the load) and a failed sample costs NaN
     unc = Uncertainty({**Uncertainty.paper_default().dists, "Ps": Uniform(0.001, 0.002, relative=True)})
@@ -78,7 +71,6 @@ def test_non_finite_steps_are_rejected_and_the_start_kept(plant0):
     assert res.gains.to_json() == res.start.to_json()
 
 
-@SHARED
 def test_baselines_spend_their_budget_on_the_same_cost(plant0):
     unc = Uncertainty.paper_default()
     g0 = tuning.initial_gains("pismc", plant0, REF)
@@ -160,7 +152,6 @@ def test_scheduled_gains_files(plant0):
         tuning.initial_gains("pismc", plant0, REF, file, schedule=3)
 
 
-@SHARED
 def test_lbfgs_never_raises_the_batch_cost_and_counts_what_it_spends(plant0):
     unc = Uncertainty.paper_default()
     res = tuning.tune(plant0, "pismc", REF, unc, method="lbfgs", steps=3, **KW)
