@@ -8,14 +8,16 @@ starts its CPU backend (XLA reads XLA_FLAGS once, when the first computation run
   the emitters make programs compile 30-50 % faster (a tuning gradient 17 s -> 9 s,
   `jaxhydro reproduce` 37 s -> 28 s), the optimisation level another 20-30 % (a tuning
   value-and-gradient 16.4 s -> 13.2 s, a forward rollout 4.4 s -> 3.0 s, reproduce
-  19.3 s -> 16.5 s), but the rollout runs 10-15 % slower and its gradient up to 2x
-  slower, and results agree to rounding (5e-12 on reproduce's boundary-layer metrics).
-  So it serves compile-bound work only: `jaxhydro reproduce` and the test suite; the
-  studies keep XLA's defaults.
+  19.3 s -> 16.5 s). The machine code is slower: the 3 s rollout 10 % slower at batch 1
+  (reproduce's runs) but 3.4x slower at batch 1,024 (the emitters alone: 10-25 %, the
+  gradient up to 2x), and results agree to rounding (5e-12 on reproduce's boundary-layer
+  metrics). So it serves compile-bound work with small batches only: `jaxhydro
+  reproduce` and the test suite; the studies keep XLA's defaults. (Level 0 with the
+  fusion emitters is far worse: a gradient 75x slower.)
 
 An unknown flag in XLA_FLAGS is fatal to XLA, so these flags are only passed on
-the jaxlib releases it was checked on (`FAST_COMPILE_JAXLIB`); elsewhere `fast_compile`
-does nothing.
+the jaxlib releases they were checked on (`FAST_COMPILE_JAXLIB`); elsewhere
+`fast_compile` does nothing.
 """
 
 from __future__ import annotations
