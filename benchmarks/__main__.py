@@ -1,9 +1,11 @@
 """python -m benchmarks [NAMES...] [options]: run the benchmark suite.
 
-NAMES: throughput, breakdown, baselines, roofline, gradient, tuning_step, montecarlo
-(default: all but baselines, tuning_step and montecarlo, in that order; the baselines
-take about 20 minutes, montecarlo (jaxhydro montecarlo end to end) about 3,
-tuning_step (a step of jaxhydro tune, both reverse-mode schemes) about 3).
+NAMES: throughput, breakdown, baselines, roofline, gradient, thunks, tuning_step, montecarlo
+(default: all but baselines, thunks, tuning_step and montecarlo, in that order; the
+baselines take about 20 minutes, montecarlo (jaxhydro montecarlo end to end) about 3,
+tuning_step (a step of jaxhydro tune, both reverse-mode schemes) about 3, thunks (the
+thunks per control period of the forward pass and its gradient, batch --grad-batch,
+the first of --horizons) about 1).
 
 The suite runs with one XLA host device per CPU core (it sets
 XLA_FLAGS=--xla_force_host_platform_device_count=<cores> unless XLA_FLAGS is
@@ -18,7 +20,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-NAMES = ("throughput", "breakdown", "baselines", "roofline", "gradient", "tuning_step", "montecarlo")
+NAMES = ("throughput", "breakdown", "baselines", "roofline", "gradient", "thunks", "tuning_step", "montecarlo")
 DEFAULT = ("throughput", "breakdown", "roofline", "gradient")
 
 
@@ -101,6 +103,8 @@ def main(argv=None) -> int:
             results[name] = suite.roofline(args.roofline_batch, args.fresh, log, results.get("throughput"))
         elif name == "gradient":
             results[name] = suite.gradient(args.horizons, args.grad_batch, args.repeats, args.budget, args.fresh, log)
+        elif name == "thunks":
+            results[name] = suite.thunks(args.grad_batch, args.horizons[0], args.repeats, args.budget, log)
         elif name == "tuning_step":
             results[name] = suite.tuning_step(args.grad_batch, args.repeats, args.budget, args.fresh, log)
         elif name == "montecarlo":

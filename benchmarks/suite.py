@@ -1,4 +1,4 @@
-"""The benchmarks: throughput, breakdown, baselines, roofline, gradient, montecarlo.
+"""The benchmarks: throughput, breakdown, baselines, roofline, gradient, thunks, tuning_step, montecarlo.
 
 Every benchmark runs the paper's setup (default arm, PISMC with boundary
 layer, cycloidal motion, dt = 1 ms) with payloads drawn uniformly in [0, 10] kg,
@@ -286,6 +286,24 @@ def roofline(batch, fresh, log, throughput_res=None):
 
 
 # --- gradient ----------------------------------------------------------------
+# the gradient benchmarks' parameters: PISMC's (poles, log gammas, log delta) at the defaults
+THETA0 = (jnp.array([[-80.0, -100.0, -120.0]] * 3), jnp.log(jnp.array([1e3, 1e5, 1e5])), jnp.log(2e4))
+
+
+def gains_cost(horizon, checkpoint):
+    """(theta, payloads (B,)) -> mean RMS error of the batch, PISMC designed from theta
+    (`THETA0`'s form) on the nominal plant: what the gradient benchmarks differentiate."""
+    plant, _, ref = setup()
+
+    def cost(theta, xs):
+        poles, log_gammas, log_delta = theta
+        c = jh.PISMC.design(jh.default_plant(), ref, poles=poles, gammas=jnp.exp(log_gammas), delta=jnp.exp(log_delta))
+        rms, _ = batch_rollout(plant, c, ref, t_final=horizon, checkpoint=checkpoint)(xs)
+        return jnp.mean(rms)
+
+    return cost
+
+
 def gradient(horizons, batch, repeats, budget_s, fresh, log, max_temp_gb=12.0):
     """d(mean RMS error of a batch)/d(poles, log gammas, log delta) through design and
     rollout, against the forward pass of the same batch; peak memory from XLA."""
@@ -293,9 +311,7 @@ def gradient(horizons, batch, repeats, budget_s, fresh, log, max_temp_gb=12.0):
     res = {} if fresh else common.load(name)
     res["machine"] = common.machine()
     res.setdefault("cases", {})
-    plant, _, ref = setup()
-    xs = payloads(batch)
-    theta0 = (jnp.array([[-80.0, -100.0, -120.0]] * 3), jnp.log(jnp.array([1e3, 1e5, 1e5])), jnp.log(2e4))
+    xs, theta0 = payloads(batch), THETA0
 
     for horizon in horizons:
         for ckpt in (True, False):
@@ -303,14 +319,7 @@ def gradient(horizons, batch, repeats, budget_s, fresh, log, max_temp_gb=12.0):
             if key in res["cases"]:
                 log(f"  gradient {key}: done before, kept")
                 continue
-
-            def cost(theta, xs):
-                poles, log_gammas, log_delta = theta
-                c = jh.PISMC.design(jh.default_plant(), ref, poles=poles, gammas=jnp.exp(log_gammas),
-                                    delta=jnp.exp(log_delta))  # fmt: skip
-                rms, _ = batch_rollout(plant, c, ref, t_final=horizon, checkpoint=ckpt)(xs)
-                return jnp.mean(rms)
-
+            cost = gains_cost(horizon, ckpt)
             grad_fn = jax.grad(cost)
             t0 = time.perf_counter()
             compiled = jax.jit(grad_fn).lower(theta0, xs).compile()
@@ -334,6 +343,41 @@ def gradient(horizons, batch, repeats, budget_s, fresh, log, max_temp_gb=12.0):
             common.save(name, res)
             msg = case.get("skipped") or f"grad/forward {case['ratio']:.2f} (of minima {case['ratio_of_minima']:.2f})"
             log(f"  gradient {key}: {msg}, peak memory {temp_gb:.3f} GB, gradient compile {grad_compile:.1f} s")
+    return res
+
+
+def thunks(batch, horizon, repeats, budget_s, log):
+    """What one control period costs XLA, forward against gradient (the gradient benchmark's
+    cost, per-step rematerialised scheme, one device): thunks per period in the optimised
+    HLO (`hlo.per_period`), XLA's cost analysis (loop bodies counted once), and the two
+    programs timed in alternation."""
+    from . import hlo
+
+    xs, theta0, cost = payloads(batch), THETA0, gains_cost(horizon, checkpoint=False)
+    n_steps = int(round(horizon / DT))
+    res = dict(machine=common.machine(), batch=batch, horizon_s=horizon, programs={})
+    compiled = {}
+    for name, fn in (("forward", cost), ("gradient", jax.grad(cost))):
+        compiled[name] = jax.jit(fn).lower(theta0, xs).compile()
+        ca = compiled[name].cost_analysis()
+        ca = ca[0] if isinstance(ca, list) else ca
+        res["programs"][name] = dict(
+            thunks_per_period=hlo.per_period(compiled[name].as_text(), n_steps),
+            cost_analysis={k: float(ca.get(k, 0.0)) for k in ("flops", "transcendentals", "bytes accessed")},
+        )  # fmt: skip
+    t = common.time_interleaved(compiled, theta0, xs, repeats=repeats, budget_s=budget_s)
+    fwd, grad = res["programs"]["forward"], res["programs"]["gradient"]
+    for name in compiled:
+        res["programs"][name]["time"] = t[name]
+    res["ratios"] = dict(
+        time_of_minima=t["gradient"]["min_s"] / t["forward"]["min_s"],
+        thunks=grad["thunks_per_period"]["total"] / fwd["thunks_per_period"]["total"],
+        **{k: grad["cost_analysis"][k] / fwd["cost_analysis"][k] for k in fwd["cost_analysis"] if fwd["cost_analysis"][k]},
+    )  # fmt: skip
+    common.save("thunks", res)
+    log(f"  thunks per period: forward {fwd['thunks_per_period']['total']}, gradient "
+        f"{grad['thunks_per_period']['total']} ({res['ratios']['thunks']:.2f}x); time {res['ratios']['time_of_minima']:.2f}x; "
+        f"flops {res['ratios']['flops']:.2f}x")  # fmt: skip
     return res
 
 

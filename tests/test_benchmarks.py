@@ -1,0 +1,32 @@
+"""The benchmarks' own instruments (the suite itself lives in benchmarks/, run apart)."""
+
+import jax
+import jax.numpy as jnp
+
+from benchmarks import hlo
+
+
+def _program(length):
+    """A time loop of `length` periods with a 3-trip inner loop, as the rollout has."""
+
+    def f(x):
+        def stage(i, y):
+            return jnp.sin(y) * 1.5 + jnp.sqrt(jnp.abs(y) + i)
+
+        def period(c, _):
+            return jax.lax.fori_loop(0, 3, stage, c) * jnp.cos(c), None
+
+        return jax.lax.scan(period, x, None, length=length)[0]
+
+    return jax.jit(f).lower(jnp.linspace(0.0, 1.0, 64)).compile().as_text()
+
+
+def test_thunk_census_counts_one_period_whatever_the_horizon():
+    """Thunks per period are those of the time loop's body (its nested loops weighted by
+    their trips), so they do not depend on how many periods the program runs; the loop
+    of another trip count is not taken for the time loop."""
+    short, long = hlo.per_period(_program(50), 50), hlo.per_period(_program(120), 120)
+    assert short["total"] > 0 and len(short["loops"]) == 1
+    assert short["total"] == long["total"] and short["by_op"] == long["by_op"]
+    assert sum(short["by_op"].values()) == short["total"] == next(iter(short["loops"].values()))
+    assert hlo.per_period(_program(50), 120)["total"] == 0
