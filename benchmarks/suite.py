@@ -350,7 +350,7 @@ def thunks(batch, horizon, repeats, budget_s, log):
     """What one control period costs XLA, forward against gradient (the gradient benchmark's
     cost, per-step rematerialised scheme, one device): thunks per period in the optimised
     HLO (`hlo.per_period`), XLA's cost analysis (loop bodies counted once), and the two
-    programs timed in alternation."""
+    programs timed in alternation. One case, so it always reruns (no --fresh needed)."""
     from . import hlo
 
     xs, theta0, cost = payloads(batch), THETA0, gains_cost(horizon, checkpoint=False)
