@@ -35,13 +35,17 @@ _RK4_NODES = (0.5, 0.5, 1.0)  # stages 2-4 start at x + node * h * k_previous
 _RK4_WEIGHTS = (1 / 6, 1 / 3, 1 / 3, 1 / 6)
 
 
-def rk4_period(kern: PlantKernel, x, u, h, first_terms):
+def rk4_period(kern: PlantKernel, x, u, h, first_terms, remat_stages: bool = False):
     """One classic RK4 step of length h under the held input u; the first stage
     reuses `first_terms` (= kern.terms(x), computed for the sample anyway).
 
     Stages 2-4 run as a loop of three: XLA compiles the right-hand side once
     (its fusion would otherwise duplicate work across unrolled stages, and the
-    compile time triples), at no cost in speed."""
+    compile time triples), at no cost in speed. `remat_stages`: reverse mode
+    stores each stage's carry, not its ~125 intermediates, and recomputes the
+    stage (`python -m benchmarks gradient`: with the sqrt(n) segments, the
+    gradient 9.9x -> 8.3x the forward pass at 1 s, 11.1x -> 8.7x at 3 s, memory
+    2.5x less; with per-step rematerialisation it is slower, 6.2x -> 8.3x)."""
     k1 = kern.xdot(x, u, first_terms)
     dtype = jnp.result_type(h, x[0])
     nodes, weights = jnp.asarray(_RK4_NODES, dtype), jnp.asarray(_RK4_WEIGHTS[1:], dtype)
@@ -51,6 +55,8 @@ def rk4_period(kern: PlantKernel, x, u, h, first_terms):
         k = kern.rhs(tuple(a + nodes[i] * h * b for a, b in zip(x, k)), u)
         return k, tuple(t + weights[i] * b for t, b in zip(total, k))
 
+    if remat_stages:
+        stage = jax.checkpoint(stage, policy=jax.checkpoint_policies.nothing_saveable)
     _, total = jax.lax.fori_loop(0, 3, stage, (k1, tuple(_RK4_WEIGHTS[0] * b for b in k1)))
     return tuple(a + h * t for a, t in zip(x, total))
 
@@ -130,9 +136,10 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
         return record, alive, terms, u, cstate_new, status, t_stop, acc
 
     def period(x, u, terms):
-        x = rk4_period(kern, x, u, h, terms)
+        rk4 = lambda y, y_terms: rk4_period(kern, y, u, h, y_terms, remat_stages=cfg.checkpoint)
+        x = rk4(x, terms)
         if cfg.substeps > 1:
-            x = jax.lax.fori_loop(1, cfg.substeps, lambda _, y: rk4_period(kern, y, u, h, kern.terms(y)), x)
+            x = jax.lax.fori_loop(1, cfg.substeps, lambda _, y: rk4(y, kern.terms(y)), x)
         return x
 
     def step(carry, k):
