@@ -9,6 +9,8 @@ and the function is differentiable in `values` (worst case, sensitivity, tuning)
 
 from __future__ import annotations
 
+import threading
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -97,8 +99,8 @@ def metrics_program(rollout: SampleRollout):
 
 def run_batch(program, values: dict, devices=None) -> dict:
     """Metrics of every sample of `values` (name -> (K, ...)) as NumPy arrays by `program`
-    (`metrics_program`), the batch sharded over `devices` (default: this process's local
-    devices) on a 1-D mesh."""
+    (`metrics_program`, or its compiled form from `compile_in_background`), the batch
+    sharded over `devices` (default: this process's local devices) on a 1-D mesh."""
     devices = devices or jax.local_devices()
     k = len(next(iter(values.values())))
     pad = (-k) % len(devices)
@@ -108,16 +110,52 @@ def run_batch(program, values: dict, devices=None) -> dict:
     return {n: np.asarray(v)[:k] for n, v in out.items()}
 
 
+def _sharding(k: int, devices):
+    """Where `shard` places a batch of k samples: split over the devices on a 1-D mesh when
+    k divides evenly, else on the first one."""
+    if len(devices) == 1 or k % len(devices):
+        return jax.sharding.SingleDeviceSharding(devices[0])
+    return NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch"))
+
+
 def shard(values: dict, devices=None) -> dict:
     """`values` (name -> (K, ...)) placed with the batch axis split over `devices`
     (default: this process's local devices) on a 1-D mesh; K must divide evenly, else
-    the arrays stay on the default device."""
+    the arrays stay on the first device."""
     devices = devices or jax.local_devices()
     k = len(next(iter(values.values())))
-    values = {n: jnp.asarray(v) for n, v in values.items()}
-    if len(devices) == 1 or k % len(devices):
-        return values
-    return jax.device_put(values, NamedSharding(Mesh(np.array(devices), ("batch",)), PartitionSpec("batch")))
+    return jax.device_put({n: jnp.asarray(v) for n, v in values.items()}, _sharding(k, devices))
+
+
+def compile_in_background(program, shapes: dict, devices=None):
+    """Start compiling `program` (`metrics_program`) ahead of time for a batch of `shapes`
+    (name -> (K, ...), float) placed as `run_batch` places it, in a thread of its own:
+    XLA releases the GIL while it compiles, so the caller samples the first chunk (and
+    other programs compile) meanwhile. Returns a function that waits for the compiled
+    program and returns it (re-raising what the compilation raised)."""
+    devices = devices or jax.local_devices()
+    k = next(iter(shapes.values()))[0]
+    k += (-k) % len(devices)  # run_batch pads to a multiple of the devices
+    dtype = jnp.result_type(float)
+    args = {n: jax.ShapeDtypeStruct((k,) + tuple(s[1:]), dtype, sharding=_sharding(k, devices)) for n, s in shapes.items()}
+    box = {}
+
+    def work():
+        try:
+            box["compiled"] = program.lower(args).compile()
+        except BaseException as e:  # handed to the caller
+            box["error"] = e
+
+    thread = threading.Thread(target=work, name="jaxhydro-compile", daemon=True)
+    thread.start()
+
+    def wait():
+        thread.join()
+        if "error" in box:
+            raise box["error"]
+        return box["compiled"]
+
+    return wait
 
 
 def in_chunks(fn, draws: dict, chunk: int):

@@ -4,8 +4,9 @@ Every controller is designed once (by the caller) on the nominal plant; sample
 i draws its parameters from `uncertainty` (by index, so chunking does not
 change them), builds its plant and runs the same closed loop. Samples go in
 chunks of `chunk`: each chunk is one vmapped program, compiled once per
-controller (`batch.metrics_program`) and sharded over this process's local devices
-(`batch.run_batch`).
+controller (`batch.metrics_program`; ahead of time, in the background while the
+first chunk is sampled, `batch.compile_in_background`) and sharded over this
+process's local devices (`batch.run_batch`).
 With several processes (`jax.distributed`), process p takes chunks p, p + P,
 ... and process 0 writes the summary once all are done.
 
@@ -169,15 +170,17 @@ def _load_chunk(path):
 
 
 def run_chunk(programs, uncertainty, plant, key, indices, devices=None):
-    """Sample `indices`, reject the non-physical ones, run every controller's program
-    (`batch.metrics_program`). Returns (values, {controller: metrics}) as NumPy arrays."""
+    """Sample `indices`, reject the non-physical ones, run every controller's program.
+    programs: controller -> a function returning its program (`batch.metrics_program`
+    compiled, the waiter of `batch.compile_in_background`), called once the samples are
+    drawn. Returns (values, {controller: metrics}) as NumPy arrays."""
     values = uncertainty.sample(key, indices, plant)
     ok = uncertainty.physical(values)
     nominal = {n: np.broadcast_to(np.asarray(batch_lib.parameters.nominal(plant, n)), v.shape[1:]) for n, v in values.items()}
     safe = {n: np.where(ok.reshape((-1,) + (1,) * (v.ndim - 1)), v, nominal[n]) for n, v in values.items()}
     results = {}
     for name, program in programs.items():
-        m = batch_lib.run_batch(program, safe, devices)
+        m = batch_lib.run_batch(program(), safe, devices)
         m["status"] = np.where(ok, m["status"], REJECTED)
         m["chattering"] = m["chattering"] & ok
         results[name] = m
@@ -217,14 +220,17 @@ def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n
     store = _open_store(out, config, resume) if out is not None else None
     _barrier("store open")
 
+    start = time.perf_counter()  # the study's wall clock, compilation included
     key = jax.random.PRNGKey(seed)
-    programs = {name: batch_lib.metrics_program(r) for name, r in rollouts.items()}
     n_chunks = -(-n_samples // chunk)
     mine = range(jax.process_index(), n_chunks, jax.process_count())
     done = {k for k in mine if store is not None and _chunk_path(store, k).exists()}
     in_memory = {}
-    start = time.perf_counter()
     todo = [k for k in mine if k not in done]
+    # every controller's chunk program compiles in the background while the first chunk is sampled
+    shapes = {n: (chunk,) + np.shape(batch_lib.parameters.nominal(plant, n)) for n in uncertainty.names}
+    programs = {name: batch_lib.compile_in_background(batch_lib.metrics_program(r), shapes, devices)
+                for name, r in rollouts.items()} if todo else {}  # fmt: skip
     bar = _progress(sum(min(chunk, n_samples - k * chunk) for k in todo), progress)
     for k in todo:
         lo, hi = k * chunk, min((k + 1) * chunk, n_samples)
