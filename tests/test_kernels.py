@@ -110,6 +110,38 @@ def test_shipped_closed_form_equals_reference(rng):
     assert m[0][1] == 0 and m[0][2] == 0
 
 
+def test_shipped_closed_form_is_what_the_generator_writes():
+    """The shipped module is the generator's current output (regenerate it with
+    `python -m jaxhydro.kernels.symbolic` after changing the generator)."""
+    spec = karm.ArmSpec.from_arm(jh.default_plant().arm, GRAVITY)
+    shipped = symbolic.SHIPPED / f"arm_{symbolic.spec_key(spec)}.py"
+    assert symbolic.source(spec) == shipped.read_text()
+
+
+def test_sincos_equals_sin_and_cos_with_their_derivatives():
+    """kernels.scalar.sincos (one range reduction, polynomials) = jnp.sin, jnp.cos within
+    2 ulp over joint angles and far beyond, NaN for NaN and inf, exact at 0, derivatives
+    (cos, -sin) by its JVP rule, and float32 inputs stay float32."""
+    from jaxhydro.kernels.scalar import sincos
+
+    fn = jax.jit(jax.vmap(sincos))
+    x = np.concatenate([np.linspace(-7.0, 7.0, 20001), np.random.default_rng(0).uniform(-1e5, 1e5, 20000),
+                        np.arange(-64, 65) * np.pi / 4])  # fmt: skip
+    s, c = map(np.asarray, fn(jnp.asarray(x)))
+    np.testing.assert_allclose(s, np.sin(x), rtol=0, atol=4.5e-16)
+    np.testing.assert_allclose(c, np.cos(x), rtol=0, atol=4.5e-16)
+    special = np.asarray(fn(jnp.array([np.nan, np.inf, -np.inf])))
+    assert np.all(np.isnan(special))
+    assert [float(v) for v in sincos(jnp.asarray(0.0))] == [0.0, 1.0]
+    for x0 in (0.3, 2.0, -4.0):
+        ds = jax.grad(lambda a: sincos(a)[0])(x0)
+        dc = jax.grad(lambda a: sincos(a)[1])(x0)
+        assert abs(ds - np.cos(x0)) < 1e-15 and abs(dc + np.sin(x0)) < 1e-15
+    s32, c32 = sincos(jnp.float32(1.0))
+    assert s32.dtype == jnp.float32 and c32.dtype == jnp.float32
+    assert abs(float(s32) - np.sin(1.0)) < 2e-7 and abs(float(c32) - np.cos(1.0)) < 2e-7
+
+
 def test_generated_closed_form_for_a_new_arm(tmp_path, rng, monkeypatch):
     """generate() for a user's arm writes a module that equals the recursion and is found by load()."""
     monkeypatch.setenv("JAXHYDRO_CACHE", str(tmp_path))

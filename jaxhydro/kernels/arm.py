@@ -201,7 +201,8 @@ def torque_terms(spec: ArmSpec, p: ArmScalars, q, qd, qdd):
     """(T, h, M) at (q, q', q'') of (1) and (15): h = d/dt T - M q''' along the motion."""
     base = tuple(s.neg(g) for g in p.gravity)
     n = spec.n_joints
-    trig = s.materialize(tuple(jnp.cos(a) for a in q) + tuple(jnp.sin(a) for a in q))
+    pairs = [s.sincos(a) for a in q]
+    trig = s.materialize(tuple(c for _, c in pairs) + tuple(sin for sin, _ in pairs))
     cos_q, sin_q = trig[:n], trig[n:]
 
     def torque(c_, s_, qd_):

@@ -180,7 +180,7 @@ def source(spec: karm.ArmSpec) -> str:
         "",
         "import jax.numpy",
         "",
-        "from jaxhydro.kernels.scalar import materialize",
+        "from jaxhydro.kernels.scalar import materialize, sincos",
         "",
         "",
         "def torque_terms(p, q, qd, qdd):",
@@ -189,9 +189,12 @@ def source(spec: karm.ArmSpec) -> str:
         f"    ({', '.join(map(str, qdd))},) = qdd",
     ]
     lines += [f"    {name} = {_accessor(name)}" for name in used]
-    if angles.basic:
+    if angles.basic:  # (sin q_i, cos q_i) pairs, evaluated together
         names = ", ".join(str(v) for v, _ in angles.basic)
-        lines.append(f"    ({names},) = materialize(({', '.join(pr.doprint(f) for _, f in angles.basic)},))")
+        pairs = [angles.basic[k : k + 2] for k in range(0, len(angles.basic), 2)]
+        assert all(isinstance(a, sp.sin) and isinstance(b, sp.cos) and a.args == b.args for (_, a), (_, b) in pairs)
+        calls = ", ".join(f"*sincos({pr.doprint(a.args[0])})" for (_, a), _ in pairs)
+        lines.append(f"    ({names},) = materialize(({calls},))")
     lines += [f"    {v} = {pr.doprint(e)}" for v, e in angles.derived]
     lines += [f"    {z} = {pr.doprint(e)}" for z, e in temps]
     out = [pr.doprint(e) for e in reduced]

@@ -2,7 +2,7 @@
 
 import jax.numpy
 
-from jaxhydro.kernels.scalar import materialize
+from jaxhydro.kernels.scalar import materialize, sincos
 
 
 def torque_terms(p, q, qd, qdd):
@@ -22,7 +22,7 @@ def torque_terms(p, q, qd, qdd):
     o_2_0 = p.origin[2][0]
     t_0 = p.tool[0]
     xi = p.payload
-    (s0, c1, s4, c5,) = materialize((jax.numpy.sin(q1), jax.numpy.cos(q1), jax.numpy.sin(q2), jax.numpy.cos(q2),))
+    (s0, c1, s4, c5,) = materialize((*sincos(q1), *sincos(q2),))
     s2 = 2*c1*s0
     c3 = c1**2 - s0**2
     s6 = c1*s4 + c5*s0
