@@ -208,6 +208,9 @@ def source(spec: karm.ArmSpec) -> str:
     lines.append(f"    rate = ({', '.join(h)},)")
     lines.append("    mass = (" + ", ".join("(" + ", ".join(r) + ",)" for r in full) + ",)")
     lines.append("    return torque, rate, mass")
+    if not any("jax.numpy." in line for line in lines):  # the printer's functions (sin, sqrt...) need it
+        lines.remove("import jax.numpy")
+        lines.remove("")  # the blank line after it
     return "\n".join(lines) + "\n"
 
 
