@@ -73,7 +73,8 @@ def _run(step, carry, k_start, count: int, checkpoint: bool):
     mode stores each step's carry and recomputes the step (`jax.checkpoint`, nothing
     saveable): ~140 B per sample and step instead of the ~4.5 KB of every intermediate,
     and the backward pass is faster for it (`python -m benchmarks tuning_step`: a tuning
-    step 0.78 s, against 1.07 s with the segments below). With `checkpoint`: about
+    step 0.78 s, against 1.07 s with the segments below; with their RK4 stages also
+    rematerialised, `rk4_period(remat_stages=True)`, the segments take 0.72 s, this 0.74 s). With `checkpoint`: about
     sqrt(count) rematerialised segments of about sqrt(count) steps, so reverse mode
     stores O(sqrt(count)) states (besides one per saved block, like the records). The
     segments tile the count exactly where a divisor allows (1000 = 40 x 25, 3000 =

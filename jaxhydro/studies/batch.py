@@ -9,7 +9,7 @@ and the function is differentiable in `values` (worst case, sensitivity, tuning)
 
 from __future__ import annotations
 
-import threading
+import concurrent.futures
 
 import equinox as eqx
 import jax
@@ -138,24 +138,10 @@ def compile_in_background(program, shapes: dict, devices=None):
     k += (-k) % len(devices)  # run_batch pads to a multiple of the devices
     dtype = jnp.result_type(float)
     args = {n: jax.ShapeDtypeStruct((k,) + tuple(s[1:]), dtype, sharding=_sharding(k, devices)) for n, s in shapes.items()}
-    box = {}
-
-    def work():
-        try:
-            box["compiled"] = program.lower(args).compile()
-        except BaseException as e:  # handed to the caller
-            box["error"] = e
-
-    thread = threading.Thread(target=work, name="jaxhydro-compile", daemon=True)
-    thread.start()
-
-    def wait():
-        thread.join()
-        if "error" in box:
-            raise box["error"]
-        return box["compiled"]
-
-    return wait
+    worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="jaxhydro-compile")
+    future = worker.submit(lambda: program.lower(args).compile())
+    worker.shutdown(wait=False)  # its thread ends with the compilation
+    return future.result
 
 
 def in_chunks(fn, draws: dict, chunk: int):

@@ -41,9 +41,10 @@ def gradient_rollout(plant, controller, reference, uncertainty, t_final=3.0, dt=
                      checkpoint: bool | None = None) -> SampleRollout:  # fmt: skip
     """A `SampleRollout` for gradients, nothing saved along the way. Reverse mode keeps
     each step's carry (~140 B per sample and step: 27 MB for 64 samples over 3 s) and
-    recomputes the step, the fastest backward pass; with `checkpoint` it runs in sqrt(n)
-    rematerialised segments instead (`simulate(checkpoint=True)`), memory sublinear in
-    the horizon at ~1.3x the time. None: segments from SEGMENTS_FROM_STEPS periods on."""
+    recomputes the step; with `checkpoint` it runs in sqrt(n) rematerialised segments
+    instead (`simulate(checkpoint=True)`), memory sublinear in the horizon, at about the
+    same time since their RK4 stages are rematerialised too (`python -m benchmarks
+    tuning_step`: 0.72 s against 0.74 s). None: segments from SEGMENTS_FROM_STEPS periods on."""
     n_steps = int(round(t_final / dt))
     if checkpoint is None:
         checkpoint = n_steps >= SEGMENTS_FROM_STEPS
