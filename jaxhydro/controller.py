@@ -26,6 +26,7 @@ import functools
 import operator
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -128,6 +129,7 @@ def place_poles(a_r, b_r, poles) -> Float[Array, "n 3n"]:
     return jnp.linalg.solve(b_r, a_des - a_r)
 
 
+@jax.custom_jvp
 def matvec(m: Float[Array, "k n"], v: Float[Array, " n"]) -> Float[Array, " k"]:
     """m @ v written out as k sums of n products: for the controllers' small matrices
     (N x 3N), elementwise work that XLA fuses with its neighbours (under vmap, (B,)
@@ -135,6 +137,18 @@ def matvec(m: Float[Array, "k n"], v: Float[Array, " n"]) -> Float[Array, " k"]:
     k, n = m.shape
     rows, vs = [[m[i, j] for j in range(n)] for i in range(k)], [v[j] for j in range(n)]
     return jnp.stack([functools.reduce(operator.add, (a * b for a, b in zip(row, vs))) for row in rows])
+
+
+@matvec.defjvp
+def _matvec_jvp(primals, tangents):
+    """The tangent as broadcast products of the whole m and v, so that reverse mode keeps
+    m and v as two residuals and, under vmap, sums the cotangent of a shared m over the
+    batch as one (k, n) reduction per step instead of k n scalar ones. The gradient
+    benchmark's program (1 s, batch 64): 1,005 -> 904 fusions, gradient / forward
+    7.3-7.5x -> 6.5-7.0x, compile 11.6-12.8 -> 11.3-12.1 s (paired runs). The primal
+    stays elementwise (a broadcast primal is 31 % slower forward at batch 1,024)."""
+    (m, v), (dm, dv) = primals, tangents
+    return matvec(m, v), jnp.sum(dm * v + m * dv, axis=-1)
 
 
 def feedforward(b_inv, a_r, xd, jd) -> Float[Array, " n"]:
