@@ -141,14 +141,19 @@ def matvec(m: Float[Array, "k n"], v: Float[Array, " n"]) -> Float[Array, " k"]:
 
 @matvec.defjvp
 def _matvec_jvp(primals, tangents):
-    """The tangent as broadcast products of the whole m and v, so that reverse mode keeps
-    m and v as two residuals and, under vmap, sums the cotangent of a shared m over the
-    batch as one (k, n) reduction per step instead of k n scalar ones. The gradient
-    benchmark's program (1 s, batch 64): 1,005 -> 904 fusions, gradient / forward
-    7.3-7.5x -> 6.5-7.0x, compile 11.6-12.8 -> 11.3-12.1 s (paired runs). The primal
-    stays elementwise (a broadcast primal is 31 % slower forward at batch 1,024)."""
+    """Under differentiation, m @ v as broadcast products of m's rows and the whole v:
+    jax's scan hoists a loop-invariant slice out of the loop as a buffer (and XLA kernel)
+    of its own, so the k n scalars m[i, j] of the elementwise form would each be one;
+    here k rows are, the tangent keeps m and v whole, and under vmap the cotangent of a
+    shared m is one (k, n) reduction over the batch per step, not k n scalar ones. The
+    gradient benchmark's program (1 s, batch 64): 1,005 -> 797 fusions, gradient /
+    forward 7.3-8.1x -> 6.3-7.0x; the tuning cost's gradient (test-suite flags) traces in
+    5.6-6.0 s (6.1-6.3) and compiles in 6.9-7.2 s (7.8-7.9; paired runs). The forward
+    pass keeps the elementwise form: a broadcast one is 31 % slower at batch 1,024."""
     (m, v), (dm, dv) = primals, tangents
-    return matvec(m, v), jnp.sum(dm * v + m * dv, axis=-1)
+    # one row at a time, stacked like the elementwise form (vmap places the batch alike)
+    primal = jnp.stack([jnp.sum(m[i] * v, axis=-1) for i in range(m.shape[0])])
+    return primal, jnp.sum(dm * v + m * dv, axis=-1)
 
 
 def feedforward(b_inv, a_r, xd, jd) -> Float[Array, " n"]:

@@ -182,3 +182,25 @@ def test_a_gain_schedule_interpolates_its_designs_in_time(plant10):
         Scheduled.stack([0.0, 1.0, 2.0], [a, b])
     with pytest.raises(TypeError, match="depends on time"):
         s.law(ra.x[0], ra.x[0], jnp.zeros(3), jnp.zeros(3))
+
+
+def test_matvec_and_its_custom_derivative_equal_the_matrix_product():
+    """`controller.matvec` (elementwise forward, broadcast tangent): value, JVP and VJP equal
+    those of m @ v, also under vmap inside a differentiated scan (where the primal of the
+    JVP rule must batch like the function's)."""
+    from jaxhydro.controller import matvec
+
+    rng = np.random.default_rng(0)
+    m, v, dm, dv = (jnp.asarray(rng.normal(size=s)) for s in ((3, 9), (9,), (3, 9), (9,)))
+    np.testing.assert_allclose(matvec(m, v), m @ v, rtol=1e-14)
+    (out, tan), (ref, ref_tan) = jax.jvp(matvec, (m, v), (dm, dv)), jax.jvp(jnp.matmul, (m, v), (dm, dv))
+    np.testing.assert_allclose(out, ref, rtol=1e-14)
+    np.testing.assert_allclose(tan, ref_tan, rtol=1e-13)
+
+    def rollout(mv, scale, x0):
+        body = lambda x, _: (jnp.tanh(mv(scale * m[:, :3], x)), None)
+        return jnp.sum(jax.lax.scan(body, x0, None, length=4)[0])
+
+    x0 = jnp.asarray(rng.normal(size=(5, 3)))
+    grad = lambda mv: jax.grad(lambda s: jnp.sum(jax.vmap(lambda x: rollout(mv, s, x))(x0)))(0.7)
+    np.testing.assert_allclose(grad(matvec), grad(jnp.matmul), rtol=1e-12)
