@@ -132,7 +132,8 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
         q_ref = tuple(qref_tab[k, i] for i in range(n))
         err = tuple(a - b for a, b in zip(q, q_ref))
         code = sample_check(x, err, p_l, p_supply, max_error)
-        alive, status, t_stop, acc = bookkeep(code, t, status, t_stop, acc, err, u_cmd, p_l, u_max)
+        alive, status, t_stop, acc = bookkeep(code, t, status, t_stop, acc, jnp.stack(err), jnp.stack(u_cmd),
+                                              jnp.stack(p_l), u_max)  # fmt: skip
         record = (t, x, q, q_ref, u, info.sigma, p_l)
         return record, alive, terms, u, cstate_new, status, t_stop, acc
 
@@ -161,7 +162,7 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
     x = tuple(x0[i] for i in range(3 * n))
     cstate = controller.init(jnp.zeros((), dtype), x0, reference)
     t_final = cfg.n_steps * dt
-    carry = (x, cstate, jnp.asarray(Status.FINISHED), t_final, Acc.zeros(tuple(x[0::3])))
+    carry = (x, cstate, jnp.asarray(Status.FINISHED), t_final, Acc.zeros(jnp.stack(x[0::3])))
     z = jnp.zeros((), dtype)
     blank = (z, (z,) * (3 * n), (z,) * n, (z,) * n, (z,) * n, jnp.zeros(n, dtype), (z,) * n)  # a record
     carry = batched_like(carry + (blank,), (plant, controller, reference, x0))
