@@ -110,11 +110,36 @@ def test_shipped_closed_form_equals_reference(rng):
     assert m[0][1] == 0 and m[0][2] == 0
 
 
-def test_shipped_closed_form_is_what_the_generator_writes():
-    """The shipped module is the generator's current output (regenerate it with
-    `python -m jaxhydro.kernels.symbolic` after changing the generator)."""
+def _shipped_closed_form():
     spec = karm.ArmSpec.from_arm(jh.default_plant().arm, GRAVITY)
-    shipped = symbolic.SHIPPED / f"arm_{symbolic.spec_key(spec)}.py"
+    return spec, symbolic.SHIPPED / f"arm_{symbolic.spec_key(spec)}.py"
+
+
+def test_shipped_closed_form_comes_from_the_current_generator(tmp_path, monkeypatch):
+    """The shipped module names the digest of the generator's sources as they are
+    (regenerate it with `python -m jaxhydro.kernels.symbolic` after changing them); a
+    cached closed form from another generator is passed over."""
+    spec, shipped = _shipped_closed_form()
+    assert symbolic.digest_of(shipped) == symbolic.generator_digest()
+    monkeypatch.setenv("JAXHYDRO_CACHE", str(tmp_path))
+    other = karm.ArmSpec.from_arm(jh.default_plant().arm, jnp.array([0.0, -9.81, 0.0]))  # another geometry key
+    assert symbolic.spec_key(other) != symbolic.spec_key(spec)
+    cached = symbolic.cache_dir() / f"arm_{symbolic.spec_key(other)}.py"
+    cached.parent.mkdir(parents=True)
+    text = shipped.read_text()
+    monkeypatch.setattr(symbolic, "_LOADED", {})
+    cached.write_text(text.replace(symbolic.generator_digest(), "0" * 16))
+    assert symbolic.load(other) is None  # stale: the recursion serves
+    monkeypatch.setattr(symbolic, "_LOADED", {})
+    cached.write_text(text)
+    assert symbolic.load(other) is not None
+
+
+@pytest.mark.slow
+def test_shipped_closed_form_is_what_the_generator_writes():
+    """The shipped module is the generator's current output (~10 s of sympy; the digest
+    test above is the suite's check)."""
+    spec, shipped = _shipped_closed_form()
     assert symbolic.source(spec) == shipped.read_text()
 
 

@@ -126,7 +126,7 @@ def test_the_cost_gradient_matches_central_differences_on_every_tunable_paramete
     # the roughness prior: zero for a constant schedule, its weight x the squared knot-to-knot steps
     bump = unravel(flat.at[9].add(0.3))  # the second knot's first pole (raw_poles[1, 0, 0]): a step of 0.3
     assert float(g0.roughness()) == 0.0 and float(bump.roughness()) == pytest.approx(0.3**2, rel=1e-12)
-    rough = eqx.tree_at(lambda o: o.cost.roughness, obj, jnp.asarray(2.0))  # a traced weight: no recompile
+    rough = eqx.tree_at(lambda o: o.cost.roughness, obj, jnp.asarray(2.0, dtype=float))  # traced, not weak: no recompile
     added = float(tuning.forward(rough, bump, draws)[0]) - float(tuning.forward(obj, bump, draws)[0])
     assert added == pytest.approx(2.0 * 0.3**2, rel=1e-9)
 
