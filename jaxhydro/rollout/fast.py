@@ -132,6 +132,8 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
         q_ref = tuple(qref_tab[k, i] for i in range(n))
         err = tuple(a - b for a, b in zip(q, q_ref))
         code = sample_check(x, err, p_l, p_supply, max_error)
+        # the statistics per joint as (N,) arrays: one carried buffer (and XLA kernel) per
+        # statistic, not per statistic and joint (the Monte Carlo period loop: 95 -> 79 kernels)
         alive, status, t_stop, acc = bookkeep(code, t, status, t_stop, acc, jnp.stack(err), jnp.stack(u_cmd),
                                               jnp.stack(p_l), u_max)  # fmt: skip
         record = (t, x, q, q_ref, u, info.sigma, p_l)
