@@ -12,8 +12,10 @@ from jaxhydro.reproduce import PAPER_MOTION
 from jaxhydro.studies import Uncertainty, Uniform, gains, tuning
 
 REF = jh.CycloidalReference(**PAPER_MOTION)
-KW = dict(batch=2, t_final=0.2,  # notebook 03's small sizes: it loads these programs from the XLA cache
-          eval_every=2, check_every=1, progress=False, log=lambda *_: None)
+# every tuning run here tunes the widest set (c3 too, a schedule of two knots) at the sizes of
+# the gradient test below, so that this file compiles one objective's programs, not two
+KW = dict(batch=2, t_final=0.2, tune_c3=True, schedule=2, eval_every=2, check_every=1, progress=False,
+          log=lambda *_: None)  # fmt: skip
 
 
 def _same(a, b):
@@ -73,7 +75,7 @@ def test_non_finite_steps_are_rejected_and_the_start_kept(plant0):
 
 def test_baselines_spend_their_budget_on_the_same_cost(plant0):
     unc = Uncertainty.paper_default()
-    g0 = tuning.initial_gains("pismc", plant0, REF)
+    g0 = tuning.initial_gains("pismc", plant0, REF, tune_c3=True, schedule=2, t_final=0.2)  # KW's
     obj = tuning.make_objective(plant0, g0, REF, unc, t_final=0.2)
     draws = unc.draws(jax.random.PRNGKey(0), np.arange(2), plant0)
     out = tuning.baselines(obj, g0, draws, budget_rollouts=24, log=lambda *_: None)
