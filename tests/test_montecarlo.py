@@ -94,8 +94,8 @@ CLI = [sys.executable, "-m", "jaxhydro.cli", "montecarlo", "--samples", str(N), 
 
 
 def _env(devices):
-    # this run's XLA flags with `devices` host devices; no persistent XLA cache: each run
-    # compiles, as on a fresh machine
+    # this run's XLA flags with `devices` host devices; the CLI's own XLA cache off, so the
+    # subprocesses use only the run's (JAX_COMPILATION_CACHE_DIR, inherited from conftest.py)
     flags = re.sub(r"--xla_force_host_platform_device_count=\d+", "", os.environ.get("XLA_FLAGS", ""))
     flags = f"{flags} --xla_force_host_platform_device_count={devices}".strip()
     return {**os.environ, "XLA_FLAGS": flags, "JAXHYDRO_XLA_CACHE": "0"}
