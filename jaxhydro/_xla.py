@@ -2,22 +2,27 @@
 starts its CPU backend (XLA reads XLA_FLAGS once, when the first computation runs).
 
 * One host device per CPU core, so that batches shard over every core.
-* `fast_compile`: XLA's classic CPU loop emitters instead of its fusion emitters
-  (``--xla_cpu_use_fusion_emitters=false``), and LLVM's optimisation level 0 for the
-  machine code (``--xla_backend_optimization_level=0``). Measured on the 2-core machine:
-  the emitters make programs compile 30-50 % faster (a tuning gradient 17 s -> 9 s,
-  `jaxhydro reproduce` 37 s -> 28 s), the optimisation level another 20-30 % (a tuning
-  value-and-gradient 16.4 s -> 13.2 s, a forward rollout 4.4 s -> 3.0 s, reproduce
-  19.3 s -> 16.5 s). The machine code is slower: the 3 s rollout 10 % slower at batch 1
-  (reproduce's runs) but 3.4x slower at batch 1,024 (the emitters alone: 10-25 %, the
-  gradient up to 2x), and results agree to rounding (5e-12 on reproduce's boundary-layer
-  metrics). So it serves compile-bound work with small batches only: `jaxhydro
-  reproduce` and the test suite; the studies keep XLA's defaults. (Level 0 with the
-  fusion emitters is far worse: a gradient 75x slower.)
+* XLA's classic CPU loop emitters instead of its fusion emitters
+  (``--xla_cpu_use_fusion_emitters=false``, `CPU_FLAGS`; per program `compiler_options()`):
+  on this package's programs they compile faster and run faster. Measured on the 2-core
+  machine (jaxlib 0.10.2, same-phase pairs, 2026-12-17): a Monte Carlo chunk program
+  (2,000 samples on 2 devices) compiles in 2.75-2.99 s instead of 3.81 s and runs a
+  chunk in 1.42-1.47 s instead of 1.62-1.68 s; the 3 s rollout at batch 1,024 on one core
+  1.34-1.38 s instead of 1.63-1.64 s; a tuning value-and-gradient (batch 64, 3 s)
+  1.12-1.16 s instead of 1.17-1.18 s, its first call 30-32 s instead of 48-50 s.
+  (Earlier code, before the batch-last kernel, ran slower with them, so keep measuring.)
+* `fast_compile`: besides, LLVM's optimisation level 0 for the machine code
+  (``--xla_backend_optimization_level=0``): programs compile another 20-30 % faster
+  (a tuning value-and-gradient 16.4 s -> 13.2 s, a forward rollout 4.4 s -> 3.0 s,
+  reproduce 19.3 s -> 16.5 s) but run slower: the 3 s rollout 10 % slower at batch 1
+  (reproduce's runs), 3.4x slower at batch 1,024, and results agree to rounding (5e-12
+  on reproduce's boundary-layer metrics). So it serves compile-bound work with small
+  batches only: `jaxhydro reproduce` and the test suite; the studies keep level 2.
+  (Level 0 with the fusion emitters is far worse: a gradient 75x slower.)
 
 An unknown flag in XLA_FLAGS is fatal to XLA, so these flags are only passed on
-the jaxlib releases they were checked on (`FAST_COMPILE_JAXLIB`); elsewhere
-`fast_compile` does nothing.
+the jaxlib releases they were checked on (`CHECKED_JAXLIB`); elsewhere
+only the device count is set.
 """
 
 from __future__ import annotations
@@ -25,8 +30,9 @@ from __future__ import annotations
 import os
 from importlib import metadata
 
-FAST_COMPILE_FLAGS = ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=0")
-FAST_COMPILE_JAXLIB = ("0.10.",)  # release prefixes on which XLA takes FAST_COMPILE_FLAGS
+CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0",)
+CHECKED_JAXLIB = ("0.10.",)  # release prefixes on which XLA takes these flags
 
 
 def _jaxlib_version() -> str:
@@ -39,9 +45,20 @@ def _jaxlib_version() -> str:
 def default_flags(devices: int | None = None, fast_compile: bool = False) -> str:
     """XLA_FLAGS for `devices` host devices (default: one per core)."""
     flags = [f"--xla_force_host_platform_device_count={devices or os.cpu_count() or 1}"]
-    if fast_compile and _jaxlib_version().startswith(FAST_COMPILE_JAXLIB):
-        flags.extend(FAST_COMPILE_FLAGS)
+    if _jaxlib_version().startswith(CHECKED_JAXLIB):
+        flags.extend(CPU_FLAGS + (FAST_COMPILE_FLAGS if fast_compile else ()))
     return " ".join(flags)
+
+
+def compiler_options() -> dict:
+    """`CPU_FLAGS` as `jax.jit(..., compiler_options=...)` takes them, for the programs a
+    Python user compiles through the library (a Monte Carlo chunk) without the CLI's
+    XLA_FLAGS; empty off the CPU or on unchecked jaxlib releases."""
+    import jax
+
+    if jax.default_backend() != "cpu" or not _jaxlib_version().startswith(CHECKED_JAXLIB):
+        return {}
+    return {"xla_cpu_use_fusion_emitters": False}
 
 
 def set_default_flags(fast_compile: bool = False) -> None:
