@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from ..kernels.plant import PlantKernel
+from ..kernels.scalar import materialize
 from ..plant import saturate
 from ..utils import batched_like, where
 from .results import Acc, SimResult, Status, bookkeep, sample_check
@@ -123,8 +124,12 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
     def observe(k, x, cstate, status, t_stop, acc):
         """Sample k: control, checks, statistics; also the arm terms at x for RK4."""
         t = k * dt
-        terms = kern.terms(x)
-        p_l = terms[3]
+        # P_L computed once (`materialize`): it feeds the checks, the statistics, the record
+        # and the first RK4 stage, and XLA fused its chain (the arm's torque) into each of
+        # them (the Monte Carlo chunk: 20 % less time per period; batch 1: 5-8 %)
+        *arm_terms, p_l = kern.terms(x)
+        p_l = materialize(p_l)
+        terms = (*arm_terms, p_l)
         u_cmd, info, cstate_new = controller.step_desired(cstate, t, jnp.stack(x), xd_tab[k], jd_tab[k])
         u_cmd = tuple(u_cmd[i] for i in range(n))
         u = tuple(saturate(v, u_max) for v in u_cmd)

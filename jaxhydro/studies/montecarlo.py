@@ -35,6 +35,7 @@ import time
 
 import jax
 import numpy as np
+from tqdm.auto import tqdm  # here, not in the study: an import beside the compiling thread waits on the GIL
 
 from .._version import __version__
 from ..rollout import Status
@@ -295,8 +296,6 @@ def _barrier(name):
 
 
 def _progress(total, enabled):
-    from tqdm.auto import tqdm
-
     return tqdm(total=total, unit="sample", disable=not enabled or jax.process_index() != 0, smoothing=0.3,
                 desc="montecarlo")  # fmt: skip
 
