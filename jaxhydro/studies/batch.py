@@ -130,18 +130,22 @@ def shard(values: dict, devices=None) -> dict:
 
 
 def compile_in_background(program, shapes: dict, devices=None):
-    """Start compiling `program` (`metrics_program`) ahead of time for a batch of `shapes`
-    (name -> (K, ...), float) placed as `run_batch` places it, in a thread of its own:
-    XLA releases the GIL while it compiles, so the caller samples the first chunk (and
-    other programs compile) meanwhile. Returns a function that waits for the compiled
-    program and returns it (re-raising what the compilation raised)."""
+    """Trace and lower `program` (`metrics_program`) for a batch of `shapes` (name -> (K,
+    ...), float) placed as `run_batch` places it, then start XLA's compilation in a thread
+    of its own: XLA releases the GIL while it compiles, so the caller samples the first
+    chunk (and other programs compile) meanwhile. Tracing and lowering stay in the
+    caller's thread: they hold the GIL, and beside the sampling they slowed each other
+    (a Monte Carlo study's first chunk: trace and sampling 3.7 s together, 2.2 + 1.0 s
+    one after the other). Returns a function that waits for the compiled program and
+    returns it (re-raising what the compilation raised)."""
     devices = devices or jax.local_devices()
     k = next(iter(shapes.values()))[0]
     k += (-k) % len(devices)  # run_batch pads to a multiple of the devices
     dtype = jnp.result_type(float)
     args = {n: jax.ShapeDtypeStruct((k,) + tuple(s[1:]), dtype, sharding=_sharding(k, devices)) for n, s in shapes.items()}
+    lowered = program.trace(args).lower()
     worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="jaxhydro-compile")
-    future = worker.submit(lambda: program.lower(args).compile())
+    future = worker.submit(lowered.compile)
     worker.shutdown(wait=False)  # its thread ends with the compilation
     return future.result
 
