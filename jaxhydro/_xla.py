@@ -9,8 +9,9 @@ starts its CPU backend (XLA reads XLA_FLAGS once, when the first computation run
   (2,000 samples on 2 devices) compiles in 2.75-2.99 s instead of 3.81 s and runs a
   chunk in 1.42-1.47 s instead of 1.62-1.68 s; the 3 s rollout at batch 1,024 on one core
   1.34-1.38 s instead of 1.63-1.64 s; a tuning value-and-gradient (batch 64, 3 s)
-  1.12-1.16 s instead of 1.17-1.18 s, its first call 30-32 s instead of 48-50 s.
-  (Earlier code, before the batch-last kernel, ran slower with them, so keep measuring.)
+  1.12-1.16 s instead of 1.17-1.18 s, its first call 30-32 s instead of 48-50 s; at
+  batch 1 the pairs were within the VM's noise (perhaps 0-10 % slower). (Earlier code,
+  before the batch-last kernel, ran slower with them, so keep measuring.)
 * `fast_compile`: besides, LLVM's optimisation level 0 for the machine code
   (``--xla_backend_optimization_level=0``): programs compile another 20-30 % faster
   (a tuning value-and-gradient 16.4 s -> 13.2 s, a forward rollout 4.4 s -> 3.0 s,
@@ -58,7 +59,11 @@ def compiler_options() -> dict:
 
     if jax.default_backend() != "cpu" or not _jaxlib_version().startswith(CHECKED_JAXLIB):
         return {}
-    return {"xla_cpu_use_fusion_emitters": False}
+    options = {}
+    for flag in CPU_FLAGS:
+        name, value = flag.lstrip("-").split("=")
+        options[name] = {"true": True, "false": False}.get(value, value)
+    return options
 
 
 def set_default_flags(fast_compile: bool = False) -> None:
