@@ -35,7 +35,7 @@ import time
 
 import jax
 import numpy as np
-from tqdm.auto import tqdm  # here, not in the study: an import beside the compiling thread waits on the GIL
+from tqdm.auto import tqdm  # at import, not inside the study: its clock runs beside a compiling thread
 
 from .._version import __version__
 from ..rollout import Status
