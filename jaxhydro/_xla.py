@@ -19,7 +19,12 @@ starts its CPU backend (XLA reads XLA_FLAGS once, when the first computation run
   (reproduce's runs), 3.4x slower at batch 1,024, and results agree to rounding (5e-12
   on reproduce's boundary-layer metrics). So it serves compile-bound work with small
   batches only: `jaxhydro reproduce` and the test suite; the studies keep level 2.
-  (Level 0 with the fusion emitters is far worse: a gradient 75x slower.)
+  (Level 0 with the fusion emitters is far worse: a gradient 75x slower.) And one LLVM
+  module per program (``--xla_cpu_parallel_codegen_split_count=1``): splitting a module
+  to generate its code on several threads cost more than it saved, with one compile per
+  core in the test suite and with reproduce's few programs alike (same-phase pairs,
+  2026-12-17, tenth session: the tuning value-and-gradient of the tests 13.9-14.1 s ->
+  11.2-12.1 s; reproduce 39.1-39.9 s -> 36.1-38.0 s in a slow spell of the VM).
 
 An unknown flag in XLA_FLAGS is fatal to XLA, so these flags are only passed on
 the jaxlib releases they were checked on (`CHECKED_JAXLIB`); elsewhere
@@ -32,7 +37,7 @@ import os
 from importlib import metadata
 
 CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
-FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0",)
+FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_parallel_codegen_split_count=1")
 CHECKED_JAXLIB = ("0.10.",)  # release prefixes on which XLA takes these flags
 
 

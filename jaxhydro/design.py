@@ -71,6 +71,14 @@ def _drift_and_input_matrix(plant, spec, x, u):
     return jnp.stack(f_r), jnp.array(b_r)
 
 
+def _input_matrices(plant, spec, x, us):
+    """B_r(X, sgn U) for each U in `us`; on the fast kernel (spec not None) the arm's
+    terms once for all of them."""
+    if spec is None:
+        return [plant.drift_and_input_matrix(x, u)[1] for u in us]
+    return [jnp.array(b) for b in PlantKernel.build(plant, spec).input_matrices(tuple(x), [tuple(u) for u in us])]
+
+
 def _pointwise(plant: Plant, ctrl: PISMC, x, sgn_u, spec=None):
     """(||H X|| / ||X||, ||E||, mu) at one state and one sign pattern of U."""
     b_inv = jnp.linalg.inv(ctrl.b_bar_r)
@@ -236,8 +244,7 @@ def _margin(plant: Plant, controller: PISMC, reference, ts, dt, spec):
         now = controller.at(t)  # a gain schedule's PISMC at t
         rho = now.gammas[1] * safe_norm(xd) + now.gammas[2] * safe_norm(now.omega(xd, jd))
         lam = []
-        for s in (1.0, -1.0):
-            _, b_r = _drift_and_input_matrix(plant, spec, xd, jnp.full(n, s, xd.dtype))
+        for b_r in _input_matrices(plant, spec, xd, [jnp.full(n, s, xd.dtype) for s in (1.0, -1.0)]):
             g = b_r @ now.b_bar_inv  # |lambda_max| <= ||g||_2
             lam.append(jnp.sqrt(top_eigenvalue(g.T @ g)))
         return dt * rho / now.switching.width * jnp.maximum(*lam)

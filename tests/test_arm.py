@@ -38,21 +38,20 @@ def closed_form_potential(q, xi):
 
 
 def test_mass_matrix_matches_closed_form(rng):
-    for _ in range(20):
-        q = jnp.asarray(rng.uniform(-np.pi, np.pi, 3))
-        xi = float(rng.uniform(0, 10))
-        m = jh.mass_matrix(jh.default_plant(payload=xi), q)
-        ref = closed_form_mass(q, xi)
-        np.testing.assert_allclose(m, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+    # at 20 random states and payloads, one compiled program (vmapped): eager, op by op, it took 10 s
+    q = jnp.asarray(rng.uniform(-np.pi, np.pi, (20, 3)))
+    xi = jnp.asarray(rng.uniform(0, 10, 20))
+    m = jax.jit(jax.vmap(lambda q, xi: jh.mass_matrix(jh.default_plant(payload=xi), q)))(q, xi)
+    ref = jax.vmap(closed_form_mass)(q, xi)
+    np.testing.assert_allclose(m, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
 
 
 def test_gravity_is_gradient_of_closed_form_potential(rng):
-    for _ in range(10):
-        q = jnp.asarray(rng.uniform(-np.pi, np.pi, 3))
-        xi = float(rng.uniform(0, 10))
-        g = jh.gravity(jh.default_plant(payload=xi), q)
-        ref = jax.grad(closed_form_potential)(q, xi)
-        np.testing.assert_allclose(g, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
+    q = jnp.asarray(rng.uniform(-np.pi, np.pi, (10, 3)))
+    xi = jnp.asarray(rng.uniform(0, 10, 10))
+    g = jax.jit(jax.vmap(lambda q, xi: jh.gravity(jh.default_plant(payload=xi), q)))(q, xi)
+    ref = jax.vmap(jax.grad(closed_form_potential))(q, xi)
+    np.testing.assert_allclose(g, ref, rtol=1e-12, atol=1e-12 * np.abs(ref).max())
 
 
 def test_mass_matrix_spd_and_skew_symmetry(rng, plant10):
@@ -84,16 +83,23 @@ def test_newton_euler_equals_lagrangian_construction(rng, plant10):
     """Two ways to the same dynamics: the recursion (hot path) against the
     kinetic/potential-energy construction of docs/model.md 1."""
     arm, grav = plant10.arm, plant10.gravity
-    for _ in range(10):
-        q, qd, qdd = (jnp.asarray(rng.normal(size=3)) for _ in range(3))
+
+    @jax.jit
+    @jax.vmap
+    def both(q, qd, qdd):
         m_e = arm_lib.mass_matrix_from_energy(arm, q)
-        np.testing.assert_allclose(arm_lib.mass_matrix(arm, q), m_e, rtol=1e-12, atol=1e-13)
         c_e = arm_lib.coriolis_matrix(arm, q, qd) @ qd
-        np.testing.assert_allclose(arm_lib.coriolis(arm, q, qd), c_e, rtol=1e-11, atol=1e-11)
         g_e = jax.grad(arm_lib.potential_energy, argnums=1)(arm, q, grav)
-        np.testing.assert_allclose(arm_lib.gravity_torque(arm, q, grav), g_e, rtol=1e-12, atol=1e-11)
-        t = arm_lib.inverse_dynamics(arm, q, qd, qdd, grav)
-        np.testing.assert_allclose(t, m_e @ qdd + c_e + g_e, rtol=1e-11, atol=1e-11)
+        recursion = (arm_lib.mass_matrix(arm, q), arm_lib.coriolis(arm, q, qd), arm_lib.gravity_torque(arm, q, grav),
+                     arm_lib.inverse_dynamics(arm, q, qd, qdd, grav))  # fmt: skip
+        return recursion, (m_e, c_e, g_e, m_e @ qdd + c_e + g_e)
+
+    # 10 random states, one compiled program
+    (m, c, g, t), (m_e, c_e, g_e, t_e) = both(*(jnp.asarray(rng.normal(size=(10, 3))) for _ in range(3)))
+    np.testing.assert_allclose(m, m_e, rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(c, c_e, rtol=1e-11, atol=1e-11)
+    np.testing.assert_allclose(g, g_e, rtol=1e-12, atol=1e-11)
+    np.testing.assert_allclose(t, t_e, rtol=1e-11, atol=1e-11)
 
 
 def _arm_forward_dynamics(plant, torque_fn):
@@ -149,13 +155,16 @@ def test_torque_rate_matches_time_derivative(plant10):
     d = lambda f: (lambda t: jax.jvp(f, (t,), (1.0,))[1])
     q, qd, qdd, qddd = traj, d(traj), d(d(traj)), d(d(d(traj)))
     torque = lambda t: arm_lib.inverse_dynamics(arm, q(t), qd(t), qdd(t), g)
-    for t in (0.1, 0.7, 1.9):
-        t = jnp.asarray(t)
+    eps = 1e-5
+
+    @jax.vmap  # eagerly: compiling the third derivative costs more than it saves
+    def rates(t):
         tdot = arm_lib.torque_rate(arm, q(t), qd(t), qdd(t), qddd(t), g)
-        np.testing.assert_allclose(tdot, d(torque)(t), rtol=1e-11, atol=1e-11)
-        eps = 1e-5
-        fd = (torque(t + eps) - torque(t - eps)) / (2 * eps)
-        np.testing.assert_allclose(tdot, fd, rtol=1e-7, atol=1e-7)
+        return tdot, d(torque)(t), (torque(t + eps) - torque(t - eps)) / (2 * eps)
+
+    tdot, by_autodiff, fd = rates(jnp.array([0.1, 0.7, 1.9]))
+    np.testing.assert_allclose(tdot, by_autodiff, rtol=1e-11, atol=1e-11)
+    np.testing.assert_allclose(tdot, fd, rtol=1e-7, atol=1e-7)
 
 
 def test_user_defined_planar_two_link_arm():

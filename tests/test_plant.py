@@ -26,6 +26,8 @@ def kernel_rhs(plant, x, u):
 # one compiled gradient of the plant with respect to every parameter, shared by the tests
 # (the kernel's: it is what the rollout differentiates, and it compiles in seconds)
 GRAD_PARAMS = eqx.filter_jit(eqx.filter_grad(lambda p, x, u: jnp.sum(kernel_rhs(p, x, u) ** 2)))
+# the reference right-hand side, compiled once for the file (eagerly, op by op, each call took a second)
+RHS = jax.jit(jh.plant_rhs)
 
 
 def rest_state(plant, q):
@@ -76,7 +78,7 @@ def test_valve_law_never_nan(plant0):
     p_l = plant0.load_pressure(x)
     # drive every joint's load pressure to +-2 Ps through the motor acceleration state
     dm, jm = plant0.actuators.Dm, plant0.actuators.Jm
-    rhs = jax.jit(jh.plant_rhs)
+    rhs = RHS
     # the Jacobian of the right-hand side the rollout differentiates (the kernel's; the
     # reference valve law's derivative is checked at the end)
     jac = jax.jit(jax.jacfwd(kernel_rhs, argnums=(1, 2)))
@@ -107,15 +109,10 @@ def test_flow_gain_is_the_orifice_law(plant0):
     # and the valve limit: inputs beyond U_max act as U_max
     x = rest_state(plant0, Q0)
     np.testing.assert_allclose(
-        jh.plant_rhs(plant0, x, jnp.array([50.0, -50.0, 3.0])),
-        jh.plant_rhs(plant0, x, jnp.array([10.0, -10.0, 3.0])),
-        rtol=1e-14,
+        RHS(plant0, x, jnp.array([50.0, -50.0, 3.0])), RHS(plant0, x, jnp.array([10.0, -10.0, 3.0])), rtol=1e-14
     )
     unlimited = jh.default_plant(U_max=jnp.inf)
-    assert not np.allclose(
-        jh.plant_rhs(unlimited, x, jnp.array([50.0, 0, 0])),
-        jh.plant_rhs(unlimited, x, jnp.array([10.0, 0, 0])),
-    )
+    assert not np.allclose(RHS(unlimited, x, jnp.array([50.0, 0, 0])), RHS(unlimited, x, jnp.array([10.0, 0, 0])))
 
 
 def test_vmap_over_payloads_and_grad_wrt_every_parameter(plant0):
@@ -125,7 +122,7 @@ def test_vmap_over_payloads_and_grad_wrt_every_parameter(plant0):
     xdots = jax.jit(jax.vmap(lambda xi: jh.plant_rhs(plant0.with_payload(xi), x, u)))(payloads)
     assert xdots.shape == (5, 9) and np.all(np.isfinite(xdots))
     for xi, xd in zip(payloads, xdots):  # same as one at a time
-        np.testing.assert_allclose(xd, jh.plant_rhs(jh.default_plant(payload=float(xi)), x, u), rtol=1e-12)
+        np.testing.assert_allclose(xd, RHS(jh.default_plant(payload=float(xi)), x, u), rtol=1e-12)
     assert not np.allclose(xdots[0], xdots[-1])  # payload matters
     grads = GRAD_PARAMS(plant0, x, u)
     leaves = jax.tree_util.tree_leaves_with_path(grads)

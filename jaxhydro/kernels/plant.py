@@ -153,12 +153,23 @@ class PlantKernel:
         """(f_r, B_r) with motor jerk = f_r(X) + B_r(X, sgn U) U (docs/model.md 3), as
         tuples: `jaxhydro.Plant.drift_and_input_matrix` on the kernel."""
         terms = self.terms(x)
+        drift = s.spd_solve(self._j_tot(terms[2]), self._drift_rows(x, terms))
+        return tuple(drift), self._input_matrices(x, terms, (u,))[0]
+
+    def input_matrices(self, x, us):
+        """B_r(X, sgn U) for each input in `us` (tuples), the arm's terms and J_tot^-1
+        computed once for all of them."""
+        return self._input_matrices(x, self.terms(x), us)
+
+    def _input_matrices(self, x, terms, us):
         j_tot, n = self._j_tot(terms[2]), self.n_joints
-        drift = s.spd_solve(j_tot, self._drift_rows(x, terms))
         zero, one = jnp.zeros_like(x[0]), jnp.ones_like(x[0])
         inverse = [s.spd_solve(j_tot, [one if k == j else zero for k in range(n)]) for j in range(n)]  # columns
-        gains = self._valve(terms[3], u)
-        return tuple(drift), tuple(tuple(inverse[j][i] * gains[j] for j in range(n)) for i in range(n))
+        out = []
+        for u in us:
+            gains = self._valve(terms[3], u)
+            out.append(tuple(tuple(inverse[j][i] * gains[j] for j in range(n)) for i in range(n)))
+        return out
 
     def rhs(self, x, u):
         """Xdot of (16) under the applied input u (already within the valve limit)."""
