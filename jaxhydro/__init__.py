@@ -35,7 +35,7 @@ from .controller import AbstractController, ControlInfo, ControllerState
 from .pismc import PISMC
 from .ijc import IJC
 from .schedule import Scheduled
-from .rollout import RK4, SimResult, Status, Summary, simulate, simulate_batch
+from .rollout import RK4, SimResult, Status, Summary, compile_ahead, simulate, simulate_batch
 from .studies import LogNormal, MonteCarloResult, Normal, Uncertainty, Uniform, monte_carlo
 
 __all__ = [
@@ -57,6 +57,7 @@ __all__ = [
     "UnitVector",
     "simulate",
     "simulate_batch",
+    "compile_ahead",
     "LogNormal",
     "MonteCarloResult",
     "Normal",

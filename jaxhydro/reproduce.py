@@ -26,11 +26,12 @@ from .ijc import IJC
 from .pismc import PISMC
 from .plant import default_plant
 from .reference import CycloidalReference
-from .rollout import Status, simulate
+from .rollout import Status, compile_ahead, simulate
 
 PAPER_MOTION = dict(q_start=[-0.8, -1.5, -0.5], q_goal=[1.0, 0.2, 1.2], duration=2.0)
 PAYLOADS = (0.0, 10.0)
 T_FINAL, DT = 3.0, 1e-3
+CONTINUOUS = dict(mode="continuous", rtol=1e-9, atol=1e-9)  # the check of the sampled loop
 
 
 def _batched(plant, controller, reference, payloads, **kw):
@@ -74,6 +75,10 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None) -> dict:
                                           **{k: v for k, v in kw["pismc"].items() if k != "delta"}),
     }
     log("jaxhydro reproduce: default 3-DOF arm, paper motion, 1 kHz sampled loop, RK4 plant steps")
+    sampled, continuous = dict(t_final=T_FINAL, dt=DT), dict(t_final=T_FINAL, dt=DT, **CONTINUOUS)
+    first = plant.with_payload(PAYLOADS[0])  # as _batched passes it
+    compile_ahead([(first, c, ref, sampled) for c in ctrls.values()] + [(first, ctrls["PISMC"], ref, continuous)])
+    log(f"  rollout programs compiled ({time.perf_counter() - start:.1f} s)")
     runs = {name: _batched(plant, c, ref, PAYLOADS) for name, c in ctrls.items()}
     log(f"  closed-loop runs done ({time.perf_counter() - start:.1f} s)")
 
@@ -87,7 +92,7 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None) -> dict:
     log(f"  bounds and certified run done ({time.perf_counter() - start:.1f} s)")
 
     # sampled against continuous (boundary layer, adaptive Tsit5)
-    cont = _batched(plant, ctrls["PISMC"], ref, PAYLOADS, mode="continuous", rtol=1e-9, atol=1e-9)
+    cont = _batched(plant, ctrls["PISMC"], ref, PAYLOADS, **CONTINUOUS)
     gap = [float(jnp.max(jnp.abs(s.q - c.q))) for s, c in zip(runs["PISMC"], cont)]
     log(f"  continuous-time check done ({time.perf_counter() - start:.1f} s)")
 

@@ -88,8 +88,21 @@ def test_default_pismc_tracks_and_sigma_starts_at_zero(plant10, pismc):
     np.testing.assert_allclose(res.summary.max_error, jnp.max(jnp.abs(res.error), 0), rtol=1e-12)
     np.testing.assert_allclose(res.summary.u_total_variation, jnp.sum(jnp.abs(jnp.diff(res.u, axis=0)), 0), rtol=1e-10)
     assert np.all(np.asarray(res.summary.max_error) < 1e-3)
-    # save_every decimates the output, not the loop
-    dec = jh.simulate(plant10, pismc, REF, save_every=10)
+    # save_every decimates the output, not the loop; its program compiled ahead (on a thread
+    # of its own, jh.compile_ahead), the call then compiles nothing
+    jh.compile_ahead([(plant10, pismc, REF, dict(save_every=10))])
+    compiles = []
+
+    def listen(event, secs, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(secs)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        dec = jh.simulate(plant10, pismc, REF, save_every=10)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert compiles == []
     np.testing.assert_allclose(dec.q, res.q[::10], rtol=0, atol=1e-14)
     np.testing.assert_allclose(dec.summary.rms_error, res.summary.rms_error, rtol=1e-12)
 
