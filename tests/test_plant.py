@@ -60,8 +60,9 @@ def test_physical_and_integrated_forms_agree(plant10):
     thm_dd0 = plant.physical_rhs(y0, input_signal(0.0)).reshape(n, 3)[:, 1]
     x0 = jnp.stack([thm0, thm_d0, thm_dd0], -1).reshape(-1)
     ts = jnp.linspace(0.0, 1.0, 101)
-    # both forms in one solve (one compiled solver), each with its own state
-    both = lambda t, yx, a: (plant.physical_rhs(yx[0], input_signal(t)), plant.rhs(yx[1], input_signal(t)))
+    # both forms in one solve (one compiled solver), each with its own state; the integrated
+    # form on the kernel (equal to Plant.rhs to 1e-12, test_kernels; it compiles faster)
+    both = lambda t, yx, a: (plant.physical_rhs(yx[0], input_signal(t)), kernel_rhs(plant, yx[1], input_signal(t)))
     ys, xs = (z.reshape(-1, n, 3) for z in _solve(both, (y0, x0), ts))
     for k in (0, 1):  # motor angle, velocity
         scale = np.abs(ys[:, :, k]).max(axis=0)
@@ -142,7 +143,9 @@ def test_nominal_model_is_exact_linearisation_where_dropped_terms_vanish():
     plant = jh.default_plant(payload=4.0, g=0.0, Kt=0.0, Gn=0.0)
     q_bar = jnp.array([0.1, -0.65, 0.35])
     x = rest_state(plant, q_bar)
-    jx, ju = jax.jacfwd(plant.motor_jerk, argnums=(0, 1))(x, jnp.zeros(3))
+    # the motor jerk's Jacobian on the kernel (equal to Plant.motor_jerk to 1e-12, test_kernels;
+    # eagerly through the array recursion it took 11 s)
+    jx, ju = jax.jit(jax.jacfwd(lambda x, u: kernel_rhs(plant, x, u)[2::3], argnums=(0, 1)))(x, jnp.zeros(3))
     a_r, b_r = nominal_input_rows(plant, q_bar, payload=4.0)
     np.testing.assert_allclose(jx, a_r, rtol=1e-10, atol=1e-10 * np.abs(a_r).max())
     np.testing.assert_allclose(ju, b_r, rtol=1e-10, atol=1e-10 * np.abs(b_r).max())
