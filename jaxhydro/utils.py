@@ -1,4 +1,7 @@
-"""Small pytree helpers."""
+"""Small pytree helpers, and compiling several programs at once."""
+
+import concurrent.futures
+import os
 
 import jax
 import jax.numpy as jnp
@@ -56,3 +59,16 @@ def batched_like(tree, inputs):
         return tree
     zero = sum(jnp.sum(jnp.where(jnp.isfinite(x), x, 0.0)) for x in leaves) * 0.0
     return jax.tree_util.tree_map(lambda a: a + zero.astype(jnp.result_type(a)), tree)
+
+
+def compile_concurrently(lowerings, workers: int | None = None) -> None:
+    """Compile jitted programs on `workers` threads (default: one per core), each handed to
+    XLA as soon as it is lowered: `lowerings` yields `jax.stages.Lowered` objects (e.g. a
+    generator of ``f.lower(*args)``), traced and lowered in the caller's thread (tracing
+    holds the GIL), so the next program is traced while the last compiles (XLA releases
+    the GIL). Calls that follow with arguments of the same shapes find their programs
+    compiled (JAX's caches)."""
+    with concurrent.futures.ThreadPoolExecutor(workers or os.cpu_count() or 1) as pool:
+        compiling = [pool.submit(lowered.compile) for lowered in lowerings]
+        for future in compiling:
+            future.result()  # re-raises what a compilation raised

@@ -46,6 +46,7 @@ import numpy as np
 from ..controller import AbstractController
 from ..kernels.arm import ArmSpec, UnsupportedArm
 from ..plant import AbstractPlant, Plant
+from ..utils import compile_concurrently
 from .fast import simulate_fast
 from .reference import RK4, simulate_reference
 from .results import SimResult, Status, Summary
@@ -183,27 +184,23 @@ def compile_ahead(runs, workers: int | None = None) -> None:
     """Compile the programs of several `simulate` calls at once, before they run.
 
     runs: ``(plant, controller, reference, kwargs)`` per call, `kwargs` the keyword
-    arguments of `simulate` (t_final, dt, mode, ...; its defaults elsewhere). Each program is traced and lowered in the
-    caller's thread (tracing holds the GIL) and handed to XLA on a thread of its own
-    (XLA releases the GIL while it compiles, `workers` at a time, default one per
-    core): the next program is traced while the last compiles, so a study of a few
-    compile-bound runs keeps every core busy. The calls that follow, with arguments of
-    the same shapes, find their programs compiled (JAX's caches).
+    arguments of `simulate` (t_final, dt, mode, ...; its defaults elsewhere). The
+    programs are compiled by `jaxhydro.utils.compile_concurrently` (`workers` threads,
+    default one per core): each is traced in turn while the last compiles, so a study
+    of a few compile-bound runs keeps every core busy. The calls that follow, with
+    arguments of the same shapes, find their programs compiled (JAX's caches).
     """
-    import concurrent.futures
     import inspect
-    import os
 
-    with concurrent.futures.ThreadPoolExecutor(workers or os.cpu_count() or 1) as pool:
-        compiling = []
+    def lowered():
         for plant, controller, reference, kw in runs:
             call = inspect.signature(simulate).bind(plant, controller, reference, **kw)
             call.apply_defaults()  # simulate's defaults, as the call that follows takes them
             cfg, spec, x0, max_error = _prepare(*call.args, **call.kwargs)
             program = simulate_fast if spec is not None and cfg.mode == "sampled" else simulate_reference
-            compiling.append(pool.submit(program.lower(plant, controller, reference, x0, max_error, cfg, spec).compile))
-        for future in compiling:
-            future.result()  # re-raises what a compilation raised
+            yield program.lower(plant, controller, reference, x0, max_error, cfg, spec)
+
+    compile_concurrently(lowered(), workers)
 
 
 def run_prepared(plant, controller, reference, x0, max_error, cfg, spec):

@@ -57,6 +57,7 @@ from ..ijc import DEFAULT_POLES as IJC_POLES, IJC
 from ..pismc import DEFAULT_DELTA, DEFAULT_GAMMAS, DEFAULT_POLES as PISMC_POLES, PISMC
 from ..rollout import Status
 from ..schedule import Scheduled
+from ..utils import compile_concurrently
 from . import batch as batch_lib
 from .batch import SampleRollout
 from .gains import per_knot
@@ -493,13 +494,17 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
 
     ckpt = pathlib.Path(out) / "checkpoint.pkl" if out is not None else None
     start = time.perf_counter()
-    if resume and ckpt is not None and ckpt.exists():
+    resuming = resume and ckpt is not None and ckpt.exists()
+    if resuming:
         with open(ckpt, "rb") as f:
             st = pickle.load(f)
         gains, opt_state, history, best, best_eval, start_eval, lr_scale, k0, warnings = st
         log(f"  resumed at step {k0} from {ckpt}")
     else:
         gains, opt_state = gains0, optimizer.init(gains0)
+    # the cost's two programs compiled at once (one per core), before their first calls
+    compile_concurrently(f.lower(objective, gains, d) for f, d in ((value_and_grad, fixed), (forward, eval_draws)))
+    if not resuming:
         start_eval = score(gains0)
         best, best_eval, history, lr_scale, k0, warnings = gains0, start_eval, [], 1.0, 0, []
     from tqdm.auto import tqdm
