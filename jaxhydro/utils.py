@@ -61,14 +61,21 @@ def batched_like(tree, inputs):
     return jax.tree_util.tree_map(lambda a: a + zero.astype(jnp.result_type(a)), tree)
 
 
+def start_compiling(lowerings, workers: int | None = None) -> list:
+    """Hand jitted programs to XLA on `workers` threads (default: one per core), each as
+    soon as it is lowered, and return at once: `lowerings` yields `jax.stages.Lowered`
+    objects (e.g. a generator of ``f.lower(*args)``), traced and lowered in the caller's
+    thread (tracing holds the GIL), so the next program is traced while the last compiles
+    (XLA releases the GIL). Returns one function per program that waits for it and
+    returns it compiled (re-raising what its compilation raised). Calls that follow with
+    arguments of the same shapes find their programs compiled (JAX's caches)."""
+    pool = concurrent.futures.ThreadPoolExecutor(workers or os.cpu_count() or 1, thread_name_prefix="jaxhydro-compile")
+    futures = [pool.submit(lowered.compile) for lowered in lowerings]
+    pool.shutdown(wait=False)  # its threads end with the compilations
+    return [future.result for future in futures]
+
+
 def compile_concurrently(lowerings, workers: int | None = None) -> None:
-    """Compile jitted programs on `workers` threads (default: one per core), each handed to
-    XLA as soon as it is lowered: `lowerings` yields `jax.stages.Lowered` objects (e.g. a
-    generator of ``f.lower(*args)``), traced and lowered in the caller's thread (tracing
-    holds the GIL), so the next program is traced while the last compiles (XLA releases
-    the GIL). Calls that follow with arguments of the same shapes find their programs
-    compiled (JAX's caches)."""
-    with concurrent.futures.ThreadPoolExecutor(workers or os.cpu_count() or 1) as pool:
-        compiling = [pool.submit(lowered.compile) for lowered in lowerings]
-        for future in compiling:
-            future.result()  # re-raises what a compilation raised
+    """`start_compiling`, then wait until every program is compiled."""
+    for wait in start_compiling(lowerings, workers):
+        wait()

@@ -35,6 +35,7 @@ finished). Arrays therefore stay finite.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import warnings
 
 import diffrax
@@ -190,8 +191,6 @@ def compile_ahead(runs, workers: int | None = None) -> None:
     of a few compile-bound runs keeps every core busy. The calls that follow, with
     arguments of the same shapes, find their programs compiled (JAX's caches).
     """
-    import inspect
-
     def lowered():
         for plant, controller, reference, kw in runs:
             call = inspect.signature(simulate).bind(plant, controller, reference, **kw)

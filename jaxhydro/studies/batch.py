@@ -9,8 +9,6 @@ and the function is differentiable in `values` (worst case, sensitivity, tuning)
 
 from __future__ import annotations
 
-import concurrent.futures
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -20,6 +18,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from .. import _xla
 from ..kernels.arm import ArmSpec, UnsupportedArm
 from ..rollout import _prepare, run_prepared
+from ..utils import start_compiling
 from . import parameters
 
 PER_JOINT_METRICS = ("rms_error", "max_error", "rms_u", "u_total_variation", "peak_load_pressure", "time_at_limit")
@@ -143,11 +142,7 @@ def compile_in_background(program, shapes: dict, devices=None):
     k += (-k) % len(devices)  # run_batch pads to a multiple of the devices
     dtype = jnp.result_type(float)
     args = {n: jax.ShapeDtypeStruct((k,) + tuple(s[1:]), dtype, sharding=_sharding(k, devices)) for n, s in shapes.items()}
-    lowered = program.trace(args).lower()
-    worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="jaxhydro-compile")
-    future = worker.submit(lowered.compile)
-    worker.shutdown(wait=False)  # its thread ends with the compilation
-    return future.result
+    return start_compiling([program.trace(args).lower()], workers=1)[0]
 
 
 def in_chunks(fn, draws: dict, chunk: int):
