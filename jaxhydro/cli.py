@@ -86,6 +86,10 @@ def _tune(args) -> int:
             raise ValueError(f"--schedule must be 0 (fixed gains) or a number of knots >= 2, got {args.schedule}")
         if args.vertices < 0:
             raise ValueError(f"--vertices must be >= 0, got {args.vertices}")
+        if args.tail < 0:
+            raise ValueError(f"--tail must be >= 0, got {args.tail}")
+        if args.tail and args.reduce != "cvar":
+            raise ValueError("--tail needs --reduce cvar (the mean weighs every plant)")
         if not args.max_step > 0:
             raise ValueError(f"--max-step must be > 0, got {args.max_step}")
         if not args.learning_rate > 0:
@@ -104,7 +108,7 @@ def _tune(args) -> int:
                             t_final=args.t_final, init=init, resume=args.resume, progress=not args.quiet,
                             cost=cost, fresh_samples=not args.fixed_batch, tune_c3=args.tune_c3,
                             method=args.method, vertices=args.vertices, max_step=args.max_step,
-                            schedule=args.schedule,
+                            schedule=args.schedule, tail=args.tail,
                             baseline_methods=[m for m in args.baselines.split(",") if m] if args.baselines else ())  # fmt: skip
     except (ValueError, TypeError) as exc:
         print(f"jaxhydro tune: {exc}", file=sys.stderr)
@@ -243,6 +247,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="smooth CVaR's kinks over this fraction of its value (Rockafellar-Uryasev with a softplus "
                    "hinge; 0: the exact mean of the worst alpha; the reports always use the exact one) "
                    "(default: %(default)s)")
+    t.add_argument("--tail", type=int, default=0, metavar="M",
+                   help="with the CVaR reduction: take each step's gradient through the M costliest plants of the "
+                   "batch only, weighted as the CVaR weighs them (a forward pass over the whole batch finds them; "
+                   "exact when the others weigh nothing, as with the exact CVaR and M >= alpha x batch); the "
+                   "reverse pass, the costly part, then runs over M plants instead of the batch; 0: the whole "
+                   "batch (default: %(default)s)")
     t.add_argument("--fixed-batch", action="store_true", help="one fixed batch instead of fresh plants each step")
     t.add_argument("--vertices", type=int, default=0,
                    help="add up to this many vertices of the uncertainty box to every batch, so the rare corners "

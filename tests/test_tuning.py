@@ -155,17 +155,32 @@ def test_scheduled_gains_files(plant0):
 
 
 def test_lbfgs_never_raises_the_batch_cost_and_counts_what_it_spends(plant0):
+    """L-BFGS with the tail gradient (tail=1 of a batch of 2: the exact CVaR at 10 % weighs
+    the worse plant only): the tail gradient equals the whole batch's, every step lowers
+    the fixed batch's cost, and the rollouts are counted as spent (a step after an
+    accepted one reuses the line search's forward pass)."""
     unc = Uncertainty.paper_default()
-    res = tuning.tune(plant0, "pismc", REF, unc, method="lbfgs", steps=3, **KW)
+    g0 = tuning.initial_gains("pismc", plant0, REF, tune_c3=True, schedule=2, t_final=0.2)  # KW's
+    obj = tuning.make_objective(plant0, g0, REF, unc, t_final=0.2)
+    draws = tuning.evaluation_draws(unc, plant0, 0, 2)
+    (value, aux), grad = tuning.value_and_grad(obj, g0, draws)
+    (tv, _), tgrad, info = tuning.tail_value_and_grad(obj, g0, draws, 1)
+    assert info == dict(tail=1, dropped_weight=0.0) and float(tv) == pytest.approx(float(value), rel=1e-12)
+    assert float(aux["costs"][0]) != pytest.approx(float(aux["costs"][1]), rel=1e-3)  # one plant is the worse
+    _same(tgrad, grad)
+    res = tuning.tune(plant0, "pismc", REF, unc, method="lbfgs", steps=3, tail=1, **KW)
     costs = [h["cost"] for h in res.history]
     assert all(b <= a for a, b in zip(costs, costs[1:]))  # the same fixed batch: an Armijo decrease each step
     assert all(h["trial_cost"] < h["cost"] for h in res.history if h["accepted"])
+    assert [h["tail"] for h in res.history] == [1] * 3
     spent = res.rollouts()
-    assert spent["gradient"] == 3 * 2  # one value-and-gradient of the batch of 2 per step
-    trials = sum(h["trials"] for h in res.history)
-    scored = sum("eval_cost" in h for h in res.history) + 1  # the start is scored too
-    assert spent["forward"] == 2 * (trials + scored)
+    assert spent["gradient"] == 3 * 1  # the reverse pass over the costlier plant only
+    for prev, h in zip([None] + res.history, res.history):
+        batch_pass = 0 if prev is not None and prev["accepted"] else 2
+        assert h["rollouts"]["forward"] == 2 * h["trials"] + 2 * ("eval_cost" in h) + batch_pass
     assert res.best_eval <= res.start_eval
+    with pytest.raises(ValueError, match="tail needs the CVaR reduction"):
+        tuning.tune(plant0, "pismc", REF, unc, tail=1, cost=tuning.Cost(reduce="mean"), **KW)
     with pytest.raises(ValueError, match="method must be one of"):
         tuning.tune(plant0, "pismc", REF, unc, method="sgd", steps=1, **KW)
 

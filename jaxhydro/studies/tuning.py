@@ -300,15 +300,26 @@ class Objective(eqx.Module):
         return per_sample(ro, draws)
 
     def __call__(self, gains, draws):
+        """(batch cost, aux): aux holds the mean of each cost term, n_failed, the largest
+        margin, n_chattering and `costs`, every sample's own cost."""
         s = self.per_sample(gains, draws)
         terms = {k: jnp.mean(v) for k, v in s["terms"].items()}
         total = self.cost.reduce_batch(s["cost"])
         if isinstance(gains, ScheduledGains):  # a prior on the schedule, not a sample's cost
-            terms["roughness"] = self.cost.roughness * gains.roughness()
+            terms["roughness"] = self._prior(gains)
             total = total + terms["roughness"]
         aux = dict(terms=terms, n_failed=jnp.sum(~s["ok"]), margin=jnp.max(s["margin"]),
-                   n_chattering=jnp.sum(s["chattering"]))  # fmt: skip
+                   n_chattering=jnp.sum(s["chattering"]), costs=s["cost"])  # fmt: skip
         return total, aux
+
+    def _prior(self, gains):
+        return self.cost.roughness * gains.roughness() if isinstance(gains, ScheduledGains) else 0.0
+
+    def weighted(self, gains, draws, weights):
+        """sum_i weights_i cost_i over `draws` plus the schedule's prior: with the weights
+        the batch reduction gives each sample (held fixed), the same gradient as the batch
+        cost over the samples it weighs (`tail_value_and_grad`)."""
+        return jnp.sum(weights * self.per_sample(gains, draws)["cost"]) + self._prior(gains)
 
 
 def make_objective(plant, gains, reference, uncertainty, t_final=3.0, dt=1e-3, cost: Cost | None = None,
@@ -390,6 +401,37 @@ def forward(objective: Objective, gains, draws):
     return objective(gains, draws)
 
 
+@eqx.filter_jit
+def _weighted_grad(objective: Objective, gains, draws, weights):
+    return eqx.filter_grad(lambda g: objective.weighted(g, draws, weights))(gains)
+
+
+@eqx.filter_jit
+def _batch_weights(cost: Cost, costs):
+    return jax.grad(cost.reduce_batch)(costs)
+
+
+def tail_value_and_grad(objective: Objective, gains, draws, tail: int, forwarded=None):
+    """((cost, aux), gradient, info) of the batch cost like `value_and_grad`, the gradient
+    taken through only the `tail` costliest samples. A CVaR weighs only the worst of a
+    batch (the exact one the worst ceil(alpha K) with 1 / k each, the smoothed one by a
+    sigmoid of its distance to the threshold), so the forward costs of the whole batch
+    (`forward`, or `forwarded`: its result at these gains and draws, e.g. the accepted
+    trial of a line search) give each sample's weight, dc/dc_i, and the reverse pass runs
+    over the `tail` heaviest only: the gradient is exact when the rest weigh nothing (the
+    exact CVaR with tail >= ceil(alpha K)); info["dropped_weight"] is the weight left out
+    (of 1)."""
+    value, aux = forwarded if forwarded is not None else forward(objective, gains, draws)
+    costs = np.asarray(aux["costs"])
+    w = np.asarray(_batch_weights(objective.cost, jnp.asarray(costs)))
+    order = np.argsort(np.where(np.isnan(costs), np.inf, costs), kind="stable")
+    top = np.sort(order[-tail:])
+    sub = {n: np.asarray(v)[top] for n, v in draws.items()}
+    grad = _weighted_grad(objective, gains, sub, jnp.asarray(w[top]))
+    dropped = float(np.sum(w) - np.sum(w[top]))
+    return (value, aux), grad, dict(tail=int(tail), dropped_weight=max(dropped, 0.0))
+
+
 def _finite(tree) -> bool:
     return all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree_util.tree_leaves(tree))
 
@@ -437,7 +479,7 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
          fresh_samples=True, seed=0, t_final=3.0, dt=1e-3, init: dict | None = None, tune_c3=False, schedule=0,
          cost: Cost | None = None, vertices=0, eval_vertices=None, clip=1.0, max_step=0.5, max_backtracks=8, eval_every=10,
          eval_batch=None, check_every=25, jump_factor=5.0, max_rejections=10, checkpoint_every=10, out=None,
-         resume=False, progress=True, log=print) -> TuneResult:  # fmt: skip
+         tail=0, resume=False, progress=True, log=print) -> TuneResult:  # fmt: skip
     """Tune `controller` ('pismc' or 'ijc') on `plant` (the nominal) against `uncertainty`.
 
     method "adam": `optimizer` (an optax transformation, default adam(0.02)) after
@@ -452,7 +494,10 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
     (`Uncertainty.vertices`; a fresh batch its own subset where the box has more): the
     rare corners where a plant fails are seen. The evaluation batch holds
     `eval_vertices` (default: 64 where vertices > 0, else none). init: a gains dict to start from (default: the
-    controller's defaults). schedule K >= 2: tune gains scheduled over the motion, one
+    controller's defaults). tail > 0 (CVaR only): each step's gradient through the `tail`
+    costliest samples of its batch only, the weights from a forward pass over the whole
+    batch (`tail_value_and_grad`; L-BFGS reuses its line search's accepted trial for it);
+    exact where the rest weigh nothing. schedule K >= 2: tune gains scheduled over the motion, one
     set per knot at K times evenly spaced on [0, t_final] (`ScheduledGains`, 13 K
     parameters for PISMC), all starting at init's. Each history record counts the sample rollouts spent
     (`rollouts`: "gradient" through value-and-gradient, "forward" cost only).
@@ -462,7 +507,7 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
     eval_vertices = (64 if vertices else 0) if eval_vertices is None else eval_vertices
     for name, v, lo in (("steps", steps, 1), ("batch", batch, 1), ("eval_every", eval_every, 1),
                         ("checkpoint_every", checkpoint_every, 1), ("vertices", vertices, 0),
-                        ("eval_vertices", eval_vertices, 0),
+                        ("eval_vertices", eval_vertices, 0), ("tail", tail, 0),
                         ("max_backtracks", max_backtracks, 1)):  # fmt: skip
         if not isinstance(v, (int, np.integer)) or v < lo:
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
@@ -472,12 +517,15 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
         raise ValueError("method 'lbfgs' takes no optimizer (its step is set by the line search: max_step)")
     if not max_step > 0:
         raise ValueError(f"max_step must be > 0 (log-gain units), got {max_step}")
+    if tail and (cost or Cost()).reduce != "cvar":
+        raise ValueError("tail needs the CVaR reduction (cost.reduce='cvar'): the mean weighs every sample")
     fresh_samples = fresh_samples and method == "adam"
     optimizer = optax.chain(optax.clip_by_global_norm(clip), optimizer or optax.adam(0.02)) if method == "adam" else _LBFGS
     gains0 = initial_gains(controller, plant, reference, init, tune_c3, schedule, t_final)
     objective = make_objective(plant, gains0, reference, uncertainty, t_final, dt, cost)
     eval_draws = evaluation_draws(uncertainty, plant, seed, eval_batch or batch, eval_vertices)
     fixed = training_draws(uncertainty, plant, seed, batch, vertices=vertices)
+    tail = tail if 0 < tail < _size(fixed) else 0  # a tail of the whole batch is the plain gradient
 
     def batch_draws(k):
         if fresh_samples:
@@ -502,8 +550,13 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
         log(f"  resumed at step {k0} from {ckpt}")
     else:
         gains, opt_state = gains0, optimizer.init(gains0)
-    # the cost's two programs compiled at once (one per core), before their first calls
-    compile_concurrently(f.lower(objective, gains, d) for f, d in ((value_and_grad, fixed), (forward, eval_draws)))
+    # the cost's programs compiled at once (one per core), before their first calls
+    if tail:
+        sub = {n: np.asarray(v)[:tail] for n, v in fixed.items()}
+        compile_concurrently([_weighted_grad.lower(objective, gains, sub, jnp.ones(tail)),
+                              forward.lower(objective, gains, fixed), forward.lower(objective, gains, eval_draws)])
+    else:
+        compile_concurrently(f.lower(objective, gains, d) for f, d in ((value_and_grad, fixed), (forward, eval_draws)))
     if not resuming:
         start_eval = score(gains0)
         best, best_eval, history, lr_scale, k0, warnings = gains0, start_eval, [], 1.0, 0, []
@@ -512,12 +565,19 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
     bar = tqdm(range(k0, steps), desc=f"tune {controller} ({method})", disable=not progress, initial=k0, total=steps)
     rejections = 0
     last_good = (gains, opt_state)
+    carried = None  # (gains, draws, forward result): the line search's accepted trial
     for k in bar:
         stop = False
         draws = batch_draws(k)
-        (value, aux), grad = value_and_grad(objective, gains, draws)
+        if tail:
+            reuse = carried if carried is not None and carried[0] is gains and carried[1] is draws else None
+            (value, aux), grad, tail_info = tail_value_and_grad(objective, gains, draws, tail,
+                                                                reuse[2] if reuse else None)  # fmt: skip
+            spent = dict(gradient=tail, forward=0 if reuse else _size(draws))
+        else:
+            (value, aux), grad = value_and_grad(objective, gains, draws)
+            spent, tail_info = dict(gradient=_size(draws), forward=0), {}
         value, gnorm = float(value), _norm(grad)
-        spent = dict(gradient=_size(draws), forward=0)
         accepted = [h for h in history if h["accepted"]]
         recent = [h["cost"] for h in accepted[-10:]]
         norms = [h["grad_norm"] for h in accepted[-10:]]
@@ -530,10 +590,12 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
             reason = f"gradient norm {gnorm:.3g} exploded ({gnorm / np.median(norms):.0f}x its recent median)"
         rec = dict(step=k, cost=value, grad_norm=gnorm, accepted=reason is None, reason=reason,
                    margin=float(aux["margin"]), n_failed=int(aux["n_failed"]), n_chattering=int(aux["n_chattering"]),
-                   terms={t: float(v) for t, v in aux["terms"].items()}, gains=gains.to_json(), rollouts=spent)  # fmt: skip
+                   terms={t: float(v) for t, v in aux["terms"].items()}, gains=gains.to_json(), rollouts=spent,
+                   **tail_info)  # fmt: skip
         if reason is None and method == "lbfgs":
             new, opt_state, info = _line_search(objective, gains, grad, value, draws, opt_state, max_step,
                                                 max_backtracks)  # fmt: skip
+            carried = (new, draws, info.pop("forwarded")) if new is not None else None
             spent["forward"] += info.pop("forward_rollouts")
             rec.update(info)
             if new is None:
@@ -610,11 +672,12 @@ def _line_search(objective, gains, grad, value, draws, state, max_step, max_back
     n = 0
     for _ in range(max_backtracks):
         trial = _axpy(alpha, direction, gains)
-        f = float(forward(objective, trial, draws)[0])
+        fwd = forward(objective, trial, draws)
+        f = float(fwd[0])
         n += 1
         if np.isfinite(f) and f <= value + 1e-4 * alpha * slope:
             return trial, new_state, dict(step_length=alpha * length, trial_cost=f, trials=n,
-                                          forward_rollouts=n * _size(draws))  # fmt: skip
+                                          forward_rollouts=n * _size(draws), forwarded=fwd)  # fmt: skip
         alpha *= 0.5
     return None, _LBFGS.init(gains), dict(line_search=f"no decrease along the L-BFGS direction in {n} halvings",
                                           trials=n, forward_rollouts=n * _size(draws))  # fmt: skip
@@ -719,7 +782,7 @@ def run(plant, controller, reference, uncertainty, out, *, steps=200, batch=64, 
     report = dict(
         controller=controller, method=method, steps=steps, batch=batch, vertices=kw.get("vertices", 0), seed=seed,
         schedule=kw.get("schedule", 0), n_parameters=int(sum(np.size(a) for a in jax.tree_util.tree_leaves(res.start))),
-        learning_rate=learning_rate, t_final=t_final, uncertainty=uncertainty.to_json(),
+        learning_rate=learning_rate, tail=kw.get("tail", 0), t_final=t_final, uncertainty=uncertainty.to_json(),
         start_gains=res.start.to_json(), tuned_gains=gains, eval_cost=dict(start=res.start_eval, tuned=res.best_eval),
         wall_s=res.wall_s, rollouts=res.rollouts(), warnings=res.warnings,
         rejected_steps=sum(not h["accepted"] for h in res.history),
@@ -752,13 +815,20 @@ def run(plant, controller, reference, uncertainty, out, *, steps=200, batch=64, 
 
 
 # --- derivative-free baselines on the same cost ---------------------------------------
-def gradient_cost_ratio(objective: Objective, gains, draws, repeats=3) -> float:
-    """Measured time of one value-and-gradient over time of one forward cost, same batch."""
-    fwd = lambda g, d: forward(objective, g, d)
-    jax.block_until_ready(fwd(gains, draws))
-    jax.block_until_ready(value_and_grad(objective, gains, draws))
+def gradient_cost_ratio(objective: Objective, gains, draws, repeats=3, tail=0) -> float:
+    """What one sample rollout through value-and-gradient costs in forward sample rollouts,
+    measured: the time of one value-and-gradient of the batch over that of its forward cost;
+    with `tail`, the tail gradient's pass over `tail` samples (`tail_value_and_grad`, its
+    forward pass over the batch counted apart) per sample over the batch's forward per sample."""
+    n = _size(draws)
+    if tail:
+        sub, w = {k: np.asarray(v)[:tail] for k, v in draws.items()}, jnp.full(tail, 1.0 / tail)
+        grad = lambda: _weighted_grad(objective, gains, sub, w)
+    else:
+        grad = lambda: value_and_grad(objective, gains, draws)
 
     def timed(f):
+        jax.block_until_ready(f())
         ts = []
         for _ in range(repeats):
             t = time.perf_counter()
@@ -766,7 +836,8 @@ def gradient_cost_ratio(objective: Objective, gains, draws, repeats=3) -> float:
             ts.append(time.perf_counter() - t)
         return min(ts)
 
-    return timed(lambda: value_and_grad(objective, gains, draws)) / timed(lambda: fwd(gains, draws))
+    per_sample = timed(grad) / (tail or n)
+    return per_sample / (timed(lambda: forward(objective, gains, draws)) / n)
 
 
 def baselines(objective: Objective, gains0, draws, budget_rollouts: int, *, methods=("cma-es", "nelder-mead"),
@@ -833,7 +904,8 @@ def _compare(plant, controller, reference, uncertainty, res, batch, seed, t_fina
 
     objective = make_objective(plant, res.start, reference, uncertainty, t_final, dt, cost)
     draws = training_draws(uncertainty, plant, seed, batch, vertices=vertices)
-    ratio = gradient_cost_ratio(objective, res.start, draws)
+    tail = next((h["tail"] for h in res.history if "tail" in h), 0)
+    ratio = gradient_cost_ratio(objective, res.start, draws, tail=tail)
     budget = int(forward_equivalents(res.rollouts(), ratio))
     log(f"  baselines: gradient/forward ratio {ratio:.2f}, budget {budget} forward rollouts each")
     base = baselines(objective, res.start, draws, budget, methods=methods, seed=seed, log=log)
