@@ -102,7 +102,7 @@ def _tune(args) -> int:
         if not 0 <= args.roughness < float("inf"):
             raise ValueError(f"--roughness must be a finite number >= 0, got {args.roughness}")
         cost = tuning.Cost(reduce=args.reduce, alpha=args.alpha, smoothing=args.smoothing, margin_cap=args.margin_cap,
-                           roughness=args.roughness)  # fmt: skip
+                           roughness=args.roughness, chattering_gradient=args.chattering_gradient)  # fmt: skip
         report = tuning.run(default_plant(), args.controller, ref, unc, args.out, steps=args.steps, batch=args.batch,
                             holdout=args.holdout, seed=args.seed, learning_rate=args.learning_rate,
                             t_final=args.t_final, init=init, resume=args.resume, progress=not args.quiet,
@@ -253,6 +253,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "exact when the others weigh nothing, as with the exact CVaR and M >= alpha x batch); the "
                    "reverse pass, the costly part, then runs over M plants instead of the batch; 0: the whole "
                    "batch (default: %(default)s)")
+    t.add_argument("--chattering-gradient", default="exact", choices=["exact", "margin"],
+                   help="the gradient of a plant whose run chatters: its own (exact), or its margin term's alone "
+                   "(margin: past the chattering boundary the loop is chaotic and its exact gradient is noise; the "
+                   "margin term, smooth there, points out of the region; the cost's value is unchanged) "
+                   "(default: %(default)s)")
     t.add_argument("--fixed-batch", action="store_true", help="one fixed batch instead of fresh plants each step")
     t.add_argument("--vertices", type=int, default=0,
                    help="add up to this many vertices of the uncertainty box to every batch, so the rare corners "

@@ -203,3 +203,16 @@ def test_smoothed_cvar_bounds_the_exact_one_and_has_a_weighted_mean_gradient():
             e = jnp.zeros_like(c).at[i].set(1e-6)
             np.testing.assert_allclose(g[i], (f(c + e) - f(c - e)) / 2e-6, rtol=1e-5, atol=1e-9)
 
+
+
+def test_a_chattering_sample_is_steered_by_its_margin_term_alone():
+    """Cost(chattering_gradient="margin"): a chattering sample keeps its cost's value, and
+    its gradient is the margin term's (the rollout's exact gradient is chaotic there)."""
+    rollout_part, margin_term = lambda x: x**3 + jnp.sin(x), lambda x: 2.0 * x**2
+    f = lambda x, chat: tuning._chattering_gradient(rollout_part(x) + margin_term(x), margin_term(x), chat)
+    x = 0.7
+    assert float(f(x, True)) == float(f(x, False)) == pytest.approx(x**3 + np.sin(x) + 2 * x**2, rel=1e-15)
+    assert float(jax.grad(f)(x, True)) == pytest.approx(4.0 * x, rel=1e-15)
+    assert float(jax.grad(f)(x, False)) == pytest.approx(3 * x**2 + np.cos(x) + 4 * x, rel=1e-15)
+    with pytest.raises(ValueError, match="chattering_gradient must be"):
+        tuning.Cost(chattering_gradient="zero")

@@ -203,12 +203,16 @@ class Cost(eqx.Module):
     reduce: str = eqx.field(default="cvar", static=True)  # "mean" or "cvar"
     alpha: float = eqx.field(default=0.1, static=True)  # CVaR level: the mean of the worst alpha fraction
     smoothing: float = eqx.field(default=0.0, static=True)  # CVaR's kinks smoothed over this fraction of it
+    # "margin": a chattering sample's gradient is its margin term's alone (`_chattering_gradient`); "exact": its own
+    chattering_gradient: str = eqx.field(default="exact", static=True)
 
     def __check_init__(self):
         if self.reduce not in ("mean", "cvar"):
             raise ValueError(f"reduce must be 'mean' or 'cvar', got {self.reduce!r}")
         if not 0 < self.alpha <= 1:
             raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
+        if self.chattering_gradient not in ("exact", "margin"):
+            raise ValueError(f"chattering_gradient must be 'exact' or 'margin', got {self.chattering_gradient!r}")
 
     def per_sample(self, result, plant, t_final):
         s = result.summary
@@ -255,6 +259,16 @@ def _smooth_cvar(costs, k, tau):
     return t + jnp.sum(tau * jax.nn.softplus((costs - t) / tau)) / k
 
 
+def _chattering_gradient(cost, margin_term, chattering):
+    """`cost`'s value, with the gradient of `margin_term` alone where the sample chatters.
+    Past the chattering boundary the sampled loop is chaotic and the exact gradient of its
+    rollout is noise, huge and of either sign (at the default gains, on 96 training plants
+    of which 6 chatter, on one machine: a gradient of norm 7.4e5 in log-gain units, where a
+    central difference of the cost along it gave -8.2e3); the margin term, a function of
+    the design and the plant (docs/model.md 8), is smooth there and points out of the region."""
+    return jnp.where(chattering, jax.lax.stop_gradient(cost - margin_term) + margin_term, cost)
+
+
 class Objective(eqx.Module):
     """The batch cost of gains: design on the nominal plant, roll out every sample."""
 
@@ -284,6 +298,8 @@ class Objective(eqx.Module):
                 margin = design_lib.sampled_loop_margin(plant, ctrl, self.reference, self.margin_ts, spec=ro.spec)
                 terms["margin"] = self.cost.margin * jax.nn.relu(margin - self.cost.margin_cap) ** 2
                 cost = cost + terms["margin"]
+            if self.cost.chattering_gradient == "margin":
+                cost = _chattering_gradient(cost, terms.get("margin", jnp.zeros_like(cost)), chattering & ok)
             s = result.summary
             return dict(cost=cost, terms=terms, ok=ok, chattering=chattering & ok, status=result.status,
                         margin=margin, worst_rms=jnp.max(s.rms_error), worst_max=jnp.max(s.max_error),
