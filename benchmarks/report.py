@@ -41,7 +41,7 @@ def table() -> str:
     ts = common.load("tuning_step")
     for k, c in ts.get("cases", {}).items():
         lines += ["", f"one step of jaxhydro tune ({k}, {c['devices']} devices), value+grad / forward:"]
-        for scheme in ("segments", "per_step"):
+        for scheme in [x for x in ("segments", "per_step", "tail") if f"{x}/gradient" in c["times"]]:
             g = c["times"][f"{scheme}/gradient"]
             lines.append(f"  {scheme:<10} {g['median_s']:.3f} s, ratio {c[scheme + '_ratio']:.2f} "
                          f"(of minima {c[scheme + '_ratio_of_minima']:.2f})")  # fmt: skip

@@ -386,8 +386,11 @@ def tuning_step(batch, repeats, budget_s, fresh, log, t_final=T_FINAL):
     objective (PISMC's 13 fixed gains, paper's uncertainty, batch sharded over the local
     devices) against `tuning.forward` of the same batch, for each reverse-mode scheme of
     the loop: sqrt(n) segments (`checkpoint=True`) and per-step rematerialisation (what
-    tuning uses below `worstcase.SEGMENTS_FROM_STEPS` periods). The first call of each
-    (trace + compile + run) is timed apart; then the four programs run in alternation."""
+    tuning uses below `worstcase.SEGMENTS_FROM_STEPS` periods); and the tail step of
+    `tune(tail=16)` (per-step scheme: a forward pass over the batch, the reverse pass over
+    its 16 costliest samples, `tuning.tail_value_and_grad`; at the exact CVaR of 10 % the
+    same gradient for batches up to 160). The first call of each (trace + compile + run) is
+    timed apart; then the programs run in alternation."""
     from jaxhydro.reproduce import PAPER_MOTION
     from jaxhydro.studies import Uncertainty, tuning
 
@@ -410,10 +413,17 @@ def tuning_step(batch, repeats, budget_s, fresh, log, t_final=T_FINAL):
             jax.block_until_ready(fn(obj, g0, draws))
             first[f"{scheme}/{kind}"] = time.perf_counter() - t0
             programs[f"{scheme}/{kind}"] = lambda *a, fn=fn, obj=obj: fn(obj, *a)
+    tail = 16
+    if batch > tail:
+        step = lambda g, d, obj=obj: tuning.tail_value_and_grad(obj, g, d, tail)[:2]
+        t0 = time.perf_counter()
+        jax.block_until_ready(step(g0, draws))
+        first["tail/gradient"] = time.perf_counter() - t0
+        programs["tail/gradient"] = step
     t = common.time_interleaved(programs, g0, draws, repeats=repeats, budget_s=budget_s)
     case = dict(batch=batch, t_final_s=t_final, devices=jax.device_count(), first_call_s=first, times=t)
-    for scheme in ("segments", "per_step"):
-        g, f = t[f"{scheme}/gradient"], t[f"{scheme}/forward"]
+    for scheme in ("segments", "per_step") + (("tail",) if "tail/gradient" in t else ()):
+        g, f = t[f"{scheme}/gradient"], t[f"{'per_step' if scheme == 'tail' else scheme}/forward"]
         case[f"{scheme}_ratio"] = g["median_s"] / f["median_s"]
         case[f"{scheme}_ratio_of_minima"] = g["min_s"] / f["min_s"]
         log(f"  tuning step {key} {scheme}: value+grad {g['median_s']:.3f} s (min {g['min_s']:.3f}), forward "
