@@ -12,7 +12,10 @@
   (computed on the reference, `design.sampled_loop_margin`: the loop chatters
   past about 2.2). A failed sample costs `failure_cost`. The batch is reduced
   by the mean or by CVaR (the mean of the worst `alpha` fraction; `smoothing`
-  rounds its kinks, which stall a line search).
+  rounds its kinks, which stall a line search). `chattering_gradient="margin"`: a
+  chattering sample's gradient is its margin term's alone (its rollout's is chaotic).
+* `tail_value_and_grad`: the CVaR's gradient through its costliest samples only (the
+  weights from a forward pass over the batch): what `tune(tail=M)` steps on.
 * `tune`: adam (any optax optimizer) on that cost, gradient clipping, fresh
   plant samples every step or a fixed batch. A step whose cost or gradient is
   not finite, whose gradient norm explodes against its recent history, or whose
