@@ -253,7 +253,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "exact when the others weigh nothing, as with the exact CVaR and M >= alpha x batch); the "
                    "reverse pass, the costly part, then runs over M plants instead of the batch; 0: the whole "
                    "batch (default: %(default)s)")
-    t.add_argument("--chattering-gradient", default="exact", choices=["exact", "margin"],
+    t.add_argument("--chattering-gradient", default="margin", choices=["exact", "margin"],
                    help="the gradient of a plant whose run chatters: its own (exact), or its margin term's alone "
                    "(margin: past the chattering boundary the loop is chaotic and its exact gradient is noise; the "
                    "margin term, smooth there, points out of the region; the cost's value is unchanged) "

@@ -207,7 +207,7 @@ class Cost(eqx.Module):
     alpha: float = eqx.field(default=0.1, static=True)  # CVaR level: the mean of the worst alpha fraction
     smoothing: float = eqx.field(default=0.0, static=True)  # CVaR's kinks smoothed over this fraction of it
     # "margin": a chattering sample's gradient is its margin term's alone (`_chattering_gradient`); "exact": its own
-    chattering_gradient: str = eqx.field(default="exact", static=True)
+    chattering_gradient: str = eqx.field(default="margin", static=True)
 
     def __check_init__(self):
         if self.reduce not in ("mean", "cvar"):
@@ -265,10 +265,12 @@ def _smooth_cvar(costs, k, tau):
 def _chattering_gradient(cost, margin_term, chattering):
     """`cost`'s value, with the gradient of `margin_term` alone where the sample chatters.
     Past the chattering boundary the sampled loop is chaotic and the exact gradient of its
-    rollout is noise, huge and of either sign (at the default gains, on 96 training plants
-    of which 6 chatter, on one machine: a gradient of norm 7.4e5 in log-gain units, where a
-    central difference of the cost along it gave -8.2e3); the margin term, a function of
-    the design and the plant (docs/model.md 8), is smooth there and points out of the region."""
+    rollout is noise, huge and of either sign, set by rounding: at the default gains, on 96
+    training plants of which 6 chatter, the exact gradient (norm 7.4e5 in log-gain units)
+    computed sharded over 2 devices and on one device came out opposite (cosine -0.99998),
+    and a central difference of the cost along the first gave -8.2e3; with the chattering
+    plants' margin terms instead the two agree to 1e-4. The margin term, a function of the
+    design and the plant (docs/model.md 8), is smooth there and points out of the region."""
     return jnp.where(chattering, jax.lax.stop_gradient(cost - margin_term) + margin_term, cost)
 
 
