@@ -254,9 +254,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "reverse pass, the costly part, then runs over M plants instead of the batch; 0: the whole "
                    "batch (default: %(default)s)")
     t.add_argument("--chattering-gradient", default="margin", choices=["exact", "margin"],
-                   help="the gradient of a plant whose run chatters: its own (exact), or its margin term's alone "
-                   "(margin: past the chattering boundary the loop is chaotic and its exact gradient is noise; the "
-                   "margin term, smooth there, points out of the region; the cost's value is unchanged) "
+                   help="PISMC: the gradient of a plant whose run chatters: its own (exact), or its margin term's "
+                   "alone (margin: past the chattering boundary the loop is chaotic and its exact gradient is noise; "
+                   "the margin term, smooth there, points out of the region; the cost's value is unchanged; IJC, "
+                   "which has no switching and no margin term, always takes its own) "
                    "(default: %(default)s)")
     t.add_argument("--fixed-batch", action="store_true", help="one fixed batch instead of fresh plants each step")
     t.add_argument("--vertices", type=int, default=0,

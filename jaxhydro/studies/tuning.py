@@ -206,7 +206,8 @@ class Cost(eqx.Module):
     reduce: str = eqx.field(default="cvar", static=True)  # "mean" or "cvar"
     alpha: float = eqx.field(default=0.1, static=True)  # CVaR level: the mean of the worst alpha fraction
     smoothing: float = eqx.field(default=0.0, static=True)  # CVaR's kinks smoothed over this fraction of it
-    # "margin": a chattering sample's gradient is its margin term's alone (`_chattering_gradient`); "exact": its own
+    # "margin" (PISMC): a chattering sample's gradient is its margin term's alone (`_chattering_gradient`);
+    # "exact": its own. IJC (no margin term, no switching) always takes its own
     chattering_gradient: str = eqx.field(default="margin", static=True)
 
     def __check_init__(self):
@@ -303,8 +304,9 @@ class Objective(eqx.Module):
                 margin = design_lib.sampled_loop_margin(plant, ctrl, self.reference, self.margin_ts, spec=ro.spec)
                 terms["margin"] = self.cost.margin * jax.nn.relu(margin - self.cost.margin_cap) ** 2
                 cost = cost + terms["margin"]
-            if self.cost.chattering_gradient == "margin":
-                cost = _chattering_gradient(cost, terms.get("margin", jnp.zeros_like(cost)), chattering & ok)
+            if self.cost.chattering_gradient == "margin" and "margin" in terms:  # PISMC: IJC has no
+                # switching, its loop is smooth where it chatters, and no margin term to steer it
+                cost = _chattering_gradient(cost, terms["margin"], chattering & ok)
             s = result.summary
             return dict(cost=cost, terms=terms, ok=ok, chattering=chattering & ok, status=result.status,
                         margin=margin, worst_rms=jnp.max(s.rms_error), worst_max=jnp.max(s.max_error),
