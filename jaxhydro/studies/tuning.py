@@ -576,8 +576,10 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
     # the cost's programs compiled at once (one per core), before their first calls
     if tail:
         sub = {n: np.asarray(v)[:tail] for n, v in fixed.items()}
-        compile_concurrently([_weighted_grad.lower(objective, gains, sub, jnp.ones(tail)),
-                              forward.lower(objective, gains, fixed), forward.lower(objective, gains, eval_draws)])
+        shapes = lambda d: {n: np.shape(v) for n, v in d.items()}
+        batches = [fixed] + ([eval_draws] if shapes(eval_draws) != shapes(fixed) else [])  # one program per shape
+        compile_concurrently([_weighted_grad.lower(objective, gains, sub, jnp.ones(tail))]
+                             + [forward.lower(objective, gains, d) for d in batches])
     else:
         compile_concurrently(f.lower(objective, gains, d) for f, d in ((value_and_grad, fixed), (forward, eval_draws)))
     if not resuming:
