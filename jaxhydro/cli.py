@@ -99,10 +99,13 @@ def _tune(args) -> int:
             raise ValueError(f"--smoothing must be in [0, 1), got {args.smoothing}")
         if not 0 < args.margin_cap < float("inf"):
             raise ValueError(f"--margin-cap must be a positive finite number, got {args.margin_cap}")
+        if not 0 < args.pressure_cap <= 1:
+            raise ValueError(f"--pressure-cap must be in (0, 1], got {args.pressure_cap}")
         if not 0 <= args.roughness < float("inf"):
             raise ValueError(f"--roughness must be a finite number >= 0, got {args.roughness}")
         cost = tuning.Cost(reduce=args.reduce, alpha=args.alpha, smoothing=args.smoothing, margin_cap=args.margin_cap,
-                           roughness=args.roughness, chattering_gradient=args.chattering_gradient)  # fmt: skip
+                           pressure_cap=args.pressure_cap, roughness=args.roughness,
+                           chattering_gradient=args.chattering_gradient)  # fmt: skip
         report = tuning.run(default_plant(), args.controller, ref, unc, args.out, steps=args.steps, batch=args.batch,
                             holdout=args.holdout, seed=args.seed, learning_rate=args.learning_rate,
                             t_final=args.t_final, init=init, resume=args.resume, progress=not args.quiet,
@@ -243,6 +246,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="PISMC: the sampled-loop margin m (docs/model.md 8) above which the cost is penalised; "
                    "chatter begins near 2.2, and a faster motion raises m, so a lower cap leaves headroom "
                    "(default: %(default)s)")
+    t.add_argument("--pressure-cap", type=float, default=0.8,
+                   help="peak |P_L| / Ps above which the cost is penalised, in (0, 1]: a sample beyond Ps fails, "
+                   "and a lower cap keeps a pressure reserve for heavier loads and weaker supply than the "
+                   "tuning box holds (default: %(default)s)")
     t.add_argument("--smoothing", type=float, default=0.0,
                    help="smooth CVaR's kinks over this fraction of its value (Rockafellar-Uryasev with a softplus "
                    "hinge; 0: the exact mean of the worst alpha; the reports always use the exact one) "
