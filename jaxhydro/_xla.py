@@ -12,6 +12,19 @@ starts its CPU backend (XLA reads XLA_FLAGS once, when the first computation run
   1.12-1.16 s instead of 1.17-1.18 s, its first call 30-32 s instead of 48-50 s; at
   batch 1 the pairs were within the VM's noise (perhaps 0-10 % slower). (Earlier code,
   before the batch-last kernel, ran slower with them, so keep measuring.)
+* Small loops as one kernel (`SMALL_LOOP_FLAGS`, XLA_FLAGS only: backend options that
+  `jax.jit(compiler_options=)` cannot set): XLA's thunk runtime runs every fused kernel of
+  a loop body as a task of its own, ~0.1-0.3 us each, and the rollout's period is ~180
+  kernels forward (~1,200 in reverse), so small batches ran on that overhead alone.
+  `xla_cpu_small_while_loop_byte_threshold` (raised from its default to 1e9 bytes per
+  iteration) lets XLA compile a whole while loop into one kernel, where the loop holds no
+  library call: no Eigen dot (hence `kernels.scalar.materialize`'s sum form under these
+  flags) and no YNNPACK fusion (``--xla_cpu_experimental_ynn_fusion_type=`` empty: off).
+  Measured on the 2-core Intel VM (twelfth session, VM phases vary by +-30 %): the 3 s
+  rollout at batch 1 on one device 0.085-0.11 s -> 0.0065-0.0097 s; at batch 64 0.33-0.41 s
+  -> 0.14-0.15 s; at batch 1,024 2.30-2.44 s -> 1.63-1.72 s (same-phase pairs); results
+  equal to the printed digits, and the boundary-layer runs of `jaxhydro reproduce` to
+  1e-9 (its chattering runs, chaotic, differ by rounding as before).
 * `fast_compile`: besides, LLVM's optimisation level 0 for the machine code
   (``--xla_backend_optimization_level=0``): programs compile another 20-30 % faster
   (a tuning value-and-gradient 16.4 s -> 13.2 s, a forward rollout 4.4 s -> 3.0 s,
@@ -37,6 +50,9 @@ import os
 from importlib import metadata
 
 CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+# XLA_FLAGS only: a backend option, which `jax.jit(compiler_options=)` cannot set
+SMALL_LOOP_FLAGS = ("--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000",
+                    "--xla_cpu_experimental_ynn_fusion_type=")
 FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_parallel_codegen_split_count=1")
 CHECKED_JAXLIB = ("0.10.",)  # release prefixes on which XLA takes these flags
 
@@ -52,8 +68,15 @@ def default_flags(devices: int | None = None, fast_compile: bool = False) -> str
     """XLA_FLAGS for `devices` host devices (default: one per core)."""
     flags = [f"--xla_force_host_platform_device_count={devices or os.cpu_count() or 1}"]
     if _jaxlib_version().startswith(CHECKED_JAXLIB):
-        flags.extend(CPU_FLAGS + (FAST_COMPILE_FLAGS if fast_compile else ()))
+        flags.extend(CPU_FLAGS + SMALL_LOOP_FLAGS + (FAST_COMPILE_FLAGS if fast_compile else ()))
     return " ".join(flags)
+
+
+def small_loops() -> bool:
+    """Whether XLA runs with `SMALL_LOOP_FLAGS` (read from XLA_FLAGS, which XLA reads once):
+    `jaxhydro.kernels.scalar.materialize` takes the form that keeps a loop one kernel."""
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    return all(f in flags for f in SMALL_LOOP_FLAGS)
 
 
 def compiler_options() -> dict:

@@ -21,6 +21,8 @@ import numbers
 import jax
 import jax.numpy as jnp
 
+from .._xla import small_loops
+
 _SNAP = 1e-15  # constants this close to 0 or +-1 are taken as exactly 0 or +-1
 
 
@@ -161,15 +163,21 @@ def materialize(values):
 
     XLA on a CPU fuses cheap elementwise producers into every consumer, and
     counts sin and cos as cheap: a cos shared by twenty expressions is computed
-    twenty times. Passing the values through one small matrix product (by the
-    identity) makes them the output of an unfusible operation, so they are
-    computed once and read from memory (under vmap: one (B, k) array in cache).
-    An optimization barrier would say the same, but XLA's CPU pipeline removes
-    barriers before fusion.
+    twenty times. Passing the values through an operation XLA does not fuse into
+    its consumers makes them computed once and read from memory (under vmap: one
+    (B, k) array in cache). An optimization barrier would say the same, but XLA's
+    CPU pipeline removes barriers before fusion. The operation: a product with the
+    identity matrix, or where XLA runs small loops as one kernel
+    (`jaxhydro._xla.small_loops`, the CLI's default) a sum with zeros: XLA calls
+    Eigen for the product at batches of 8 and more, and a loop with an Eigen call
+    is not made one kernel; without those flags XLA hands the sum to YNNPACK, 50 %
+    slower at batch 1,024.
     """
     stacked = jnp.stack(values)
-    eye = jnp.eye(len(values), dtype=stacked.dtype)
-    out = eye @ stacked
+    if small_loops():
+        out = jnp.sum(jnp.stack([stacked, jnp.zeros_like(stacked)]), axis=0)
+    else:
+        out = jnp.eye(len(values), dtype=stacked.dtype) @ stacked
     return tuple(out[i] for i in range(len(values)))
 
 
