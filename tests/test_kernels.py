@@ -167,6 +167,24 @@ def test_sincos_equals_sin_and_cos_with_their_derivatives():
     assert abs(float(s32) - np.sin(1.0)) < 2e-7 and abs(float(c32) - np.cos(1.0)) < 2e-7
 
 
+def test_materialize_forms_are_the_identity_and_differentiate_alike(monkeypatch):
+    """kernels.scalar.materialize, in both its forms (the identity product; the sum with
+    zeros that the small-loop XLA flags call for, `jaxhydro._xla.small_loops`), returns its
+    values unchanged under vmap and jit, and passes cotangents through unchanged."""
+    from jaxhydro import _xla
+    from jaxhydro.kernels.scalar import materialize
+
+    x = jnp.asarray(np.random.default_rng(1).normal(size=(3, 16)))
+    f = lambda a, b, c: sum(v * w for v, w in zip(materialize((a, b, c)), (1.0, 2.0, 3.0)))
+    for flags in ("", " ".join(_xla.SMALL_LOOP_FLAGS)):
+        monkeypatch.setenv("XLA_FLAGS", flags)
+        assert _xla.small_loops() == bool(flags)
+        out = jax.jit(jax.vmap(lambda a, b, c: materialize((a, b, c))))(*x)
+        np.testing.assert_array_equal(np.stack(out), np.asarray(x))
+        grads = jax.vmap(jax.grad(f, argnums=(0, 1, 2)))(*x)
+        np.testing.assert_array_equal(np.stack(grads), np.broadcast_to([[1.0], [2.0], [3.0]], (3, 16)))
+
+
 def test_generated_closed_form_for_a_new_arm(tmp_path, rng, monkeypatch):
     """generate() for a user's arm writes a module that equals the recursion and is found by load()."""
     monkeypatch.setenv("JAXHYDRO_CACHE", str(tmp_path))
