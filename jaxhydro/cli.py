@@ -101,10 +101,12 @@ def _tune(args) -> int:
             raise ValueError(f"--margin-cap must be a positive finite number, got {args.margin_cap}")
         if not 0 < args.pressure_cap <= 1:
             raise ValueError(f"--pressure-cap must be in (0, 1], got {args.pressure_cap}")
+        if not args.pole_cap > 0:
+            raise ValueError(f"--pole-cap must be > 0 rad/s (inf: no cap), got {args.pole_cap}")
         if not 0 <= args.roughness < float("inf"):
             raise ValueError(f"--roughness must be a finite number >= 0, got {args.roughness}")
         cost = tuning.Cost(reduce=args.reduce, alpha=args.alpha, smoothing=args.smoothing, margin_cap=args.margin_cap,
-                           pressure_cap=args.pressure_cap, roughness=args.roughness,
+                           pressure_cap=args.pressure_cap, roughness=args.roughness, pole_cap=args.pole_cap,
                            chattering_gradient=args.chattering_gradient)  # fmt: skip
         report = tuning.run(default_plant(), args.controller, ref, unc, args.out, steps=args.steps, batch=args.batch,
                             holdout=args.holdout, seed=args.seed, learning_rate=args.learning_rate,
@@ -277,6 +279,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="schedule the gains over the motion: one set per knot at K >= 2 times evenly spaced on "
                    "[0, --t-final], the controller interpolating their designs in time (PISMC: 13 K parameters); "
                    "0: fixed gains (default: %(default)s)")
+    t.add_argument("--pole-cap", type=float, default=float("inf"), metavar="RAD_S",
+                   help="penalise poles faster than this (rad/s; the cost adds 100 x relu(|p| / cap - 1)^2 per "
+                   "pole): a bandwidth the tuning box cannot see, as headroom for heavier payloads and weaker "
+                   "hydraulics than it holds; inf: no cap (default: %(default)s)")
     t.add_argument("--roughness", type=float, default=0.0,
                    help="with --schedule: add this weight x the sum of squared steps of the raw (log) gains from one "
                    "knot to the next to the cost, a prior for smooth schedules (default: %(default)s)")

@@ -99,6 +99,7 @@ def test_gains_file_for_a_controller_not_run(tmp_path, capsys):
         (["--smoothing", "1.5"], "--smoothing must be in [0, 1)"),
         (["--margin-cap", "0"], "--margin-cap must be a positive finite number"),
         (["--pressure-cap", "1.2"], "--pressure-cap must be in (0, 1]"),
+        (["--pole-cap", "0"], "--pole-cap must be > 0 rad/s"),
         (["--controller", "pid"], "--controller must be one of"),
         (["--gains", "IJC"], "--gains is for 'ijc', not --controller 'pismc'"),
         (["--gains", "RHP"], "poles must be real and negative (rad/s)"),

@@ -131,6 +131,11 @@ def test_the_cost_gradient_matches_central_differences_on_every_tunable_paramete
     rough = eqx.tree_at(lambda o: o.cost.roughness, obj, jnp.asarray(2.0, dtype=float))  # traced, not weak: no recompile
     added = float(tuning.forward(rough, bump, draws)[0]) - float(tuning.forward(obj, bump, draws)[0])
     assert added == pytest.approx(2.0 * 0.3**2, rel=1e-9)
+    # the bandwidth prior (a pole cap of 100 rad/s): per knot the three poles at -120 are 20 % over,
+    # the bumped -80 e^0.3 = -108 is 8 % over, those at -100 not at all; weight 100
+    capped = eqx.tree_at(lambda o: o.cost.pole_cap, obj, jnp.asarray(100.0, dtype=float))
+    added = float(tuning.forward(capped, bump, draws)[0]) - float(tuning.forward(obj, bump, draws)[0])
+    assert added == pytest.approx(100.0 * (6 * 0.2**2 + (0.8 * np.exp(0.3) - 1) ** 2), rel=1e-9)
 
 
 def test_scheduled_gains_files(plant0):

@@ -203,6 +203,11 @@ class Cost(eqx.Module):
     failure_cost: jax.Array = eqx.field(default=1e4, converter=_f)  # a failed sample (no gradient)
     roughness: jax.Array = eqx.field(default=0.0, converter=_f)  # x sum of squared raw-gain steps between
     # neighbouring knots of a gain schedule (`ScheduledGains.roughness`; fixed gains: 0), added to the batch cost
+    bandwidth: jax.Array = eqx.field(default=100.0, converter=_f)  # x sum over the poles of
+    # relu(|p| / pole_cap - 1)^2, added to the batch cost (a prior on the design, no sample in it)
+    pole_cap: jax.Array = eqx.field(default=float("inf"), converter=_f)  # rad/s; inf: no cap. The box does
+    # not see it: gains tuned on it put joint 2's fastest pole at -1,154 rad/s (|p| Ts = 1.15), and failed
+    # 3 of 512 plants beyond the box's payload; the same gains with that pole at -800 failed none
     reduce: str = eqx.field(default="cvar", static=True)  # "mean" or "cvar"
     alpha: float = eqx.field(default=0.1, static=True)  # CVaR level: the mean of the worst alpha fraction
     smoothing: float = eqx.field(default=0.0, static=True)  # CVaR's kinks smoothed over this fraction of it
@@ -327,16 +332,24 @@ class Objective(eqx.Module):
         margin, n_chattering and `costs`, every sample's own cost."""
         s = self.per_sample(gains, draws)
         terms = {k: jnp.mean(v) for k, v in s["terms"].items()}
-        total = self.cost.reduce_batch(s["cost"])
-        if isinstance(gains, ScheduledGains):  # a prior on the schedule, not a sample's cost
-            terms["roughness"] = self._prior(gains)
-            total = total + terms["roughness"]
+        priors = self._priors(gains)  # on the gains themselves, not a sample's cost
+        terms.update(priors)
+        total = self.cost.reduce_batch(s["cost"]) + sum(priors.values())
         aux = dict(terms=terms, n_failed=jnp.sum(~s["ok"]), margin=jnp.max(s["margin"]),
                    n_chattering=jnp.sum(s["chattering"]), costs=s["cost"])  # fmt: skip
         return total, aux
 
+    def _priors(self, gains) -> dict:
+        """The cost's terms on the gains alone: bandwidth (poles faster than `Cost.pole_cap`)
+        and, for a schedule, roughness."""
+        poles = jnp.abs(gains.values()["poles"])
+        out = dict(bandwidth=self.cost.bandwidth * jnp.sum(jax.nn.relu(poles / self.cost.pole_cap - 1.0) ** 2))
+        if isinstance(gains, ScheduledGains):
+            out["roughness"] = self.cost.roughness * gains.roughness()
+        return out
+
     def _prior(self, gains):
-        return self.cost.roughness * gains.roughness() if isinstance(gains, ScheduledGains) else 0.0
+        return sum(self._priors(gains).values())
 
     def weighted(self, gains, draws, weights):
         """sum_i weights_i cost_i over `draws` plus the schedule's prior: with the weights
