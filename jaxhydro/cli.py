@@ -279,10 +279,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="schedule the gains over the motion: one set per knot at K >= 2 times evenly spaced on "
                    "[0, --t-final], the controller interpolating their designs in time (PISMC: 13 K parameters); "
                    "0: fixed gains (default: %(default)s)")
-    t.add_argument("--pole-cap", type=float, default=float("inf"), metavar="RAD_S",
+    t.add_argument("--pole-cap", type=float, default=800.0, metavar="RAD_S",
                    help="penalise poles faster than this (rad/s; the cost adds 100 x relu(|p| / cap - 1)^2 per "
-                   "pole): a bandwidth the tuning box cannot see, as headroom for heavier payloads and weaker "
-                   "hydraulics than it holds; inf: no cap (default: %(default)s)")
+                   "pole): a bandwidth limit the tuning box cannot motivate, as headroom for heavier payloads and "
+                   "weaker hydraulics than it holds (without it, gains tuned on the box failed plants just beyond "
+                   "it); inf: no cap, as in the tuning runs committed before the cap (default: %(default)s)")
     t.add_argument("--roughness", type=float, default=0.0,
                    help="with --schedule: add this weight x the sum of squared steps of the raw (log) gains from one "
                    "knot to the next to the cost, a prior for smooth schedules (default: %(default)s)")

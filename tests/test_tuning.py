@@ -1,5 +1,6 @@
 """Gain tuning: the parameterisation, the guards, checkpoints and resume, the margin."""
 
+import dataclasses
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -221,3 +222,15 @@ def test_a_chattering_sample_is_steered_by_its_margin_term_alone():
     assert float(jax.grad(f)(x, False)) == pytest.approx(3 * x**2 + np.cos(x) + 4 * x, rel=1e-15)
     with pytest.raises(ValueError, match="chattering_gradient must be"):
         tuning.Cost(chattering_gradient="zero")
+
+
+def test_cost_settings_round_trip_through_json():
+    """The report records the cost it tuned (`Cost.to_json`): every weight, cap and setting,
+    read back into the same cost (an infinite cap included)."""
+    import json
+
+    c = tuning.Cost(pressure_cap=0.7, pole_cap=float("inf"), reduce="mean", smoothing=0.05)
+    d = json.loads(json.dumps(c.to_json()))
+    assert tuning.Cost(**d).to_json() == d
+    assert d["pole_cap"] == float("inf") and d["pressure_cap"] == 0.7 and d["reduce"] == "mean"
+    assert set(d) == {f.name for f in dataclasses.fields(tuning.Cost)}

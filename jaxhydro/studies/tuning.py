@@ -205,8 +205,8 @@ class Cost(eqx.Module):
     # neighbouring knots of a gain schedule (`ScheduledGains.roughness`; fixed gains: 0), added to the batch cost
     bandwidth: jax.Array = eqx.field(default=100.0, converter=_f)  # x sum over the poles of
     # relu(|p| / pole_cap - 1)^2, added to the batch cost (a prior on the design, no sample in it)
-    pole_cap: jax.Array = eqx.field(default=float("inf"), converter=_f)  # rad/s; inf: no cap. The box does
-    # not see it: gains tuned on it put joint 2's fastest pole at -1,154 rad/s (|p| Ts = 1.15), and failed
+    pole_cap: jax.Array = eqx.field(default=800.0, converter=_f)  # rad/s (inf: no cap). The box does not
+    # see it: gains tuned without it put joint 2's fastest pole at -1,154 rad/s (|p| Ts = 1.15) and failed
     # 3 of 512 plants beyond the box's payload; the same gains with that pole at -800 failed none
     reduce: str = eqx.field(default="cvar", static=True)  # "mean" or "cvar"
     alpha: float = eqx.field(default=0.1, static=True)  # CVaR level: the mean of the worst alpha fraction
@@ -222,6 +222,11 @@ class Cost(eqx.Module):
             raise ValueError(f"alpha must be in (0, 1], got {self.alpha}")
         if self.chattering_gradient not in ("exact", "margin"):
             raise ValueError(f"chattering_gradient must be 'exact' or 'margin', got {self.chattering_gradient!r}")
+
+    def to_json(self) -> dict:
+        """Every weight, cap and setting (what a report records of the cost it tuned)."""
+        return {f.name: (float(v) if isinstance(v, jax.Array) else v)
+                for f in dataclasses.fields(self) for v in [getattr(self, f.name)]}  # fmt: skip
 
     def per_sample(self, result, plant, t_final):
         s = result.summary
@@ -821,6 +826,7 @@ def run(plant, controller, reference, uncertainty, out, *, steps=200, batch=64, 
         controller=controller, method=method, steps=steps, batch=batch, vertices=kw.get("vertices", 0), seed=seed,
         schedule=kw.get("schedule", 0), n_parameters=int(sum(np.size(a) for a in jax.tree_util.tree_leaves(res.start))),
         learning_rate=learning_rate, tail=kw.get("tail", 0), t_final=t_final, uncertainty=uncertainty.to_json(),
+        cost=(kw.get("cost") or Cost()).to_json(),
         start_gains=res.start.to_json(), tuned_gains=gains, eval_cost=dict(start=res.start_eval, tuned=res.best_eval),
         wall_s=res.wall_s, rollouts=res.rollouts(), warnings=res.warnings,
         rejected_steps=sum(not h["accepted"] for h in res.history),
