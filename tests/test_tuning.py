@@ -123,9 +123,17 @@ def test_the_cost_gradient_matches_central_differences_on_every_tunable_paramete
     summed = ravel_pytree(jax.tree_util.tree_map(lambda a: a.sum(0), grad.gains))[0]
     np.testing.assert_allclose(summed, fd_fixed, rtol=1e-4)
     # the fixed gains' own objective, assessed one sample at a time, gives the same batch cost
-    a = tuning.assess(tuning.make_objective(plant0, fixed, REF, unc, t_final=0.2), fixed, draws, chunk=1)
+    fobj = tuning.make_objective(plant0, fixed, REF, unc, t_final=0.2)
+    a = tuning.assess(fobj, fixed, draws, chunk=1)
     assert a["n_samples"] == 2 and a["n_failed"] == 0
     assert a["cost"] == pytest.approx(cost(flat), rel=1e-9)  # the schedule rounds (1 - w) a + w a
+    # the outcome cost is the cost without the margin term: over 0.2 s the default gains' m stays
+    # below the cap (no margin term, the two are one); with the cap near 0 (a traced leaf) the
+    # cost takes a margin term and the outcome cost stays where it was
+    assert a["outcome_cost"] == a["cost"]
+    tight = eqx.tree_at(lambda o: o.cost.margin_cap, fobj, jnp.asarray(1e-3, dtype=float))
+    b = tuning.assess(tight, fixed, draws, chunk=1)
+    assert b["cost"] > 2 * a["cost"] and b["outcome_cost"] == pytest.approx(a["outcome_cost"], rel=1e-12)
     # the roughness prior: zero for a constant schedule, its weight x the squared knot-to-knot steps
     bump = unravel(flat.at[9].add(0.3))  # the second knot's first pole (raw_poles[1, 0, 0]): a step of 0.3
     assert float(g0.roughness()) == 0.0 and float(bump.roughness()) == pytest.approx(0.3**2, rel=1e-12)

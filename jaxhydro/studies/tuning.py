@@ -413,15 +413,20 @@ def assess(objective: Objective, gains, draws: dict, chunk: int = 256) -> dict:
     """The cost of `gains` over `draws` (name -> (K, ...), e.g. held-out plants), reduced
     like the tuning cost (CVaR or mean), with the statistics of the finished samples:
     worst-joint max and RMS error (rad), TV(U) summed over the joints (V), peak
-    |P_L| / Ps; failures by status; chattering count. Run `chunk` samples at a time
-    (one compiled shape, the last chunk padded)."""
+    |P_L| / Ps; failures by status; chattering count; and `outcome_cost`, the same
+    reduction without the margin term (PISMC), the cost of what the runs did: the margin
+    is a predictor of chattering, and on a condition the gains were not tuned for (a
+    faster motion raises m) it can charge runs in which the detector finds none. Run
+    `chunk` samples at a time (one compiled shape, the last chunk padded)."""
     from .montecarlo import FAILURES, _stats
 
     k = _size(draws)
     s = batch_lib.in_chunks(lambda part: _per_sample(objective, gains, part), draws, min(chunk, k))
     ok = s["ok"]
+    outcome = s["cost"] - s["terms"].get("margin", 0.0)
     return dict(
         n_samples=k, cost=float(objective.cost.reduce_batch(jnp.asarray(s["cost"]))),
+        outcome_cost=float(objective.cost.reduce_batch(jnp.asarray(outcome))),
         mean_cost=float(np.mean(s["cost"])), n_failed=int((~ok).sum()), n_chattering=int(s["chattering"].sum()),
         failures={name: int((s["status"] == code).sum()) for code, name in FAILURES.items()},
         worst_joint_max_error_rad=_stats(s["worst_max"][ok]), worst_joint_rms_error_rad=_stats(s["worst_rms"][ok]),
@@ -786,14 +791,16 @@ def evaluate(plant, reference, uncertainty, candidates: dict, n_samples=512, see
 
 
 def verdict(evaluation: dict, start="start") -> dict:
-    """Each candidate against the start: held-out cost drop, held-out q99 worst-joint RMS
-    ratio, and per unseen condition the cost ratio, the q99 RMS ratio, the TV(U) median
+    """Each candidate against the start: held-out cost drop (and outcome cost's, see
+    `assess`), held-out q99 worst-joint RMS ratio, and per unseen condition the cost and
+    outcome cost ratios, the q99 RMS ratio, the TV(U) median
     ratio (chattering: > 2), chattering and failed counts."""
     def ratios(block, name):
         a, b = block[start], block[name]
         q = lambda x: x["worst_joint_rms_error_rad"]["q99"]
         tv = lambda x: x["u_total_variation_volt"]["q50"]
-        return dict(cost_ratio=b["cost"] / a["cost"], rms_q99_ratio=(q(b) / q(a)) if q(a) and q(b) else None,
+        return dict(cost_ratio=b["cost"] / a["cost"], outcome_cost_ratio=b["outcome_cost"] / a["outcome_cost"],
+                    rms_q99_ratio=(q(b) / q(a)) if q(a) and q(b) else None,
                     tv_median_ratio=(tv(b) / tv(a)) if tv(a) and tv(b) else None, n_chattering=b["n_chattering"],
                     n_failed=b["n_failed"])  # fmt: skip
 
