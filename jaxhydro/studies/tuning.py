@@ -357,7 +357,7 @@ class Objective(eqx.Module):
         return sum(self._priors(gains).values())
 
     def weighted(self, gains, draws, weights):
-        """sum_i weights_i cost_i over `draws` plus the schedule's prior: with the weights
+        """sum_i weights_i cost_i over `draws` plus the priors on the gains: with the weights
         the batch reduction gives each sample (held fixed), the same gradient as the batch
         cost over the samples it weighs (`tail_value_and_grad`)."""
         return jnp.sum(weights * self.per_sample(gains, draws)["cost"]) + self._prior(gains)
