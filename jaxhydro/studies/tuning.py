@@ -866,29 +866,32 @@ def run(plant, controller, reference, uncertainty, out, *, steps=200, batch=64, 
 
 
 # --- derivative-free baselines on the same cost ---------------------------------------
-def gradient_cost_ratio(objective: Objective, gains, draws, repeats=3, tail=0) -> float:
+def gradient_cost_ratio(objective: Objective, gains, draws, repeats=5, tail=0) -> float:
     """What one sample rollout through value-and-gradient costs in forward sample rollouts,
     measured: the time of one value-and-gradient of the batch over that of its forward cost;
     with `tail`, the tail gradient's pass over `tail` samples (`tail_value_and_grad`, its
-    forward pass over the batch counted apart) per sample over the batch's forward per sample."""
+    forward pass over the batch counted apart) per sample over the batch's forward per sample.
+    Timed in `repeats` back-to-back pairs (gradient, forward), the median of the pairs'
+    ratios: the 2-core VM's speed drifts within minutes, and with every gradient repeat
+    timed before the forward ones a drift went into the ratio (the same command's read 9.6
+    and 6.75 in two runs an hour apart, and with it the baselines' budget)."""
     n = _size(draws)
     if tail:
         sub, w = {k: np.asarray(v)[:tail] for k, v in draws.items()}, jnp.full(tail, 1.0 / tail)
         grad = lambda: _weighted_grad(objective, gains, sub, w)
     else:
         grad = lambda: value_and_grad(objective, gains, draws)
+    fwd = lambda: forward(objective, gains, draws)
 
     def timed(f):
+        t = time.perf_counter()
         jax.block_until_ready(f())
-        ts = []
-        for _ in range(repeats):
-            t = time.perf_counter()
-            jax.block_until_ready(f())
-            ts.append(time.perf_counter() - t)
-        return min(ts)
+        return time.perf_counter() - t
 
-    per_sample = timed(grad) / (tail or n)
-    return per_sample / (timed(lambda: forward(objective, gains, draws)) / n)
+    jax.block_until_ready(grad())
+    jax.block_until_ready(fwd())
+    ratios = [(timed(grad) / (tail or n)) / (timed(fwd) / n) for _ in range(repeats)]
+    return float(np.median(ratios))
 
 
 def baselines(objective: Objective, gains0, draws, budget_rollouts: int, *, methods=("cma-es", "nelder-mead"),
