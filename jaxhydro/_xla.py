@@ -12,6 +12,16 @@ starts its CPU backend (XLA reads XLA_FLAGS once, when the first computation run
   1.12-1.16 s instead of 1.17-1.18 s, its first call 30-32 s instead of 48-50 s; at
   batch 1 the pairs were within the VM's noise (perhaps 0-10 % slower). (Earlier code,
   before the batch-last kernel, ran slower with them, so keep measuring.)
+* 512-bit vectors where the CPU has them (``--xla_cpu_prefer_vector_width=512``, also in
+  `CPU_FLAGS`): LLVM's default for AVX-512 CPUs is 256-bit code, and the rollout is
+  elementwise work on (B,) arrays. Measured on the 2-core Intel VM (Xeon, AVX-512,
+  fourteenth session, same-phase pairs): the 3 s rollout at batch 1,024 on one device
+  2.16-2.32 s -> 1.62-1.67 s; sharded over 2 devices (`python -m benchmarks throughput`)
+  817 -> 1,200 trajectories/s at batch 1,024, 935 -> 1,177 at 4,096, 711 -> 924 at
+  16,384; a 10,000-sample Monte Carlo 406-408 -> 498-506 trajectories/s; batch 1 and
+  the tuning gradient unchanged (within the VM's noise). Results agree to rounding
+  (the Monte Carlo summary to every printed digit; `jaxhydro reproduce`, at LLVM level 0,
+  bit for bit). On CPUs without AVX-512 the preference changes nothing.
 * Small loops as one kernel (`SMALL_LOOP_FLAGS`, XLA_FLAGS only: backend options that
   `jax.jit(compiler_options=)` cannot set): XLA's thunk runtime runs every fused kernel of
   a loop body as a task of its own, ~0.1-0.3 us each, and the rollout's period is ~180
@@ -49,7 +59,7 @@ from __future__ import annotations
 import os
 from importlib import metadata
 
-CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false", "--xla_cpu_prefer_vector_width=512")
 # XLA_FLAGS only: a backend option, which `jax.jit(compiler_options=)` cannot set
 SMALL_LOOP_FLAGS = ("--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000",
                     "--xla_cpu_experimental_ynn_fusion_type=")
@@ -90,7 +100,7 @@ def compiler_options() -> dict:
     options = {}
     for flag in CPU_FLAGS:
         name, value = flag.lstrip("-").split("=")
-        options[name] = {"true": True, "false": False}.get(value, value)
+        options[name] = {"true": True, "false": False}.get(value, int(value) if value.isdigit() else value)
     return options
 
 
