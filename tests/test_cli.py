@@ -116,3 +116,17 @@ def test_tune_bad_input_is_named_before_anything_compiles(args, match, capsys, t
     assert cli.main(["tune", "--out", str(tmp_path / "t"), "--quiet"] + args) == 2
     assert match in capsys.readouterr().err
     assert not (tmp_path / "t").exists()
+
+
+def test_tune_cost_flags_default_to_the_cost_defaults():
+    """The CLI builds its parser without importing JAX, so it spells the cost's defaults
+    out: they must be `tuning.Cost`'s, and the help's bandwidth weight its weight."""
+    from jaxhydro.studies import tuning
+
+    sub = next(a for a in cli.build_parser()._actions if a.dest == "command").choices["tune"]
+    flags = {a.dest: a for a in sub._actions}
+    cost = tuning.Cost().to_json()
+    for name in ("reduce", "alpha", "smoothing", "margin_cap", "pressure_cap", "roughness", "pole_cap",
+                 "chattering_gradient"):  # fmt: skip
+        assert flags[name].default == cost[name], name
+    assert f"{cost['bandwidth']:g} x relu(|p| / cap - 1)^2" in flags["pole_cap"].help
