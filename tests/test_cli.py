@@ -2,6 +2,7 @@
 
 import pathlib
 
+import numpy as np
 import pytest
 
 import jaxhydro as jh
@@ -130,3 +131,21 @@ def test_tune_cost_flags_default_to_the_cost_defaults():
                  "chattering_gradient"):  # fmt: skip
         assert flags[name].default == cost[name], name
     assert f"{cost['bandwidth']:g} x relu(|p| / cap - 1)^2" in flags["pole_cap"].help
+
+
+def test_xla_cpu_flags_reach_jit_as_typed_compiler_options():
+    """`_xla.CPU_FLAGS` as `jax.jit(compiler_options=)` takes them (booleans and integers
+    typed, what XLA's option parser accepts), and a program compiles with them."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxhydro import _xla
+
+    options = _xla.compiler_options()
+    if not options:
+        pytest.skip("no CPU flags on this backend or jaxlib release")
+    assert list(options) == [f.lstrip("-").split("=")[0] for f in _xla.CPU_FLAGS]
+    assert options["xla_cpu_use_fusion_emitters"] is False and options["xla_cpu_prefer_vector_width"] == 512
+    f = jax.jit(lambda x: jnp.sin(x) * 2.0, compiler_options=options)
+    x = jnp.linspace(0.0, 1.0, 37)
+    np.testing.assert_allclose(np.asarray(f(x)), np.asarray(jnp.sin(x)) * 2.0, rtol=1e-15)
