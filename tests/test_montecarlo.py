@@ -55,6 +55,12 @@ def test_same_seed_same_results_and_chunking_does_not_matter(plant0, pismc):
     worst = a.metrics["pismc"]["max_error"].max(axis=1)
     assert s["worst_joint_max_error_rad"]["max"] == worst.max()
     assert s["worst_sample"]["payload"] == a.values["payload"][np.argmax(worst)]
+    # where the wall clock went: tracing, the first chunk (with compilation), the steady rest
+    t = a.summary["timing"]
+    assert 0 < t["trace_s"] and 0 < t["first_chunk_s"] and t["trace_s"] + t["first_chunk_s"] < a.summary["wall_s"]
+    rest = a.summary["wall_s"] - t["trace_s"] - t["first_chunk_s"]  # the 2 chunks after the first, 6 samples
+    assert t["steady_trajectories_per_s"] * rest == pytest.approx(6, rel=0.05)
+    assert c.summary["timing"]["steady_trajectories_per_s"] is None  # one chunk: no steady state
 
 
 def test_failed_and_rejected_samples_are_counted_and_left_out(plant0, pismc):

@@ -232,6 +232,7 @@ def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n
     shapes = {n: (chunk,) + np.shape(batch_lib.parameters.nominal(plant, n)) for n in uncertainty.names}
     programs = {name: batch_lib.compile_in_background(batch_lib.metrics_program(r), shapes, devices)
                 for name, r in rollouts.items()} if todo else {}  # fmt: skip
+    marks, sizes = [time.perf_counter()], []  # programs traced and lowered; then each chunk's end and size
     bar = _progress(sum(min(chunk, n_samples - k * chunk) for k in todo), progress)
     for k in todo:
         lo, hi = k * chunk, min((k + 1) * chunk, n_samples)
@@ -244,6 +245,8 @@ def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n
         else:
             in_memory[k] = (idx[: hi - lo], values, results)
         bar.update(hi - lo)
+        marks.append(time.perf_counter())
+        sizes.append((hi - lo) * len(controllers))
     bar.close()
     n_run = sum(min(chunk, n_samples - k * chunk) for k in todo)
     if jax.process_count() > 1:
@@ -258,6 +261,7 @@ def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n
     summary = dict(
         n_samples=int(n_samples), seed=int(seed), chunk=int(chunk), t_final=float(t_final), dt=float(dt),
         wall_s=wall, trajectories_per_s=(n_run * len(controllers) / wall) if n_run else None,
+        timing=_timing(start, marks, sizes),
         samples_run=n_run, samples_resumed=n_samples - n_run,
         devices=n_devices, processes=jax.process_count(), uncertainty=uncertainty.to_json(),
         controllers={name: summarize(per_ctrl[name], values) for name in controllers},
@@ -268,6 +272,18 @@ def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n
         tmp.write_text(json.dumps(summary, indent=1))
         os.replace(tmp, store / "summary.json")
     return MonteCarloResult(summary=summary, values=values, metrics=per_ctrl, t_envelope=t_env, out=store)
+
+
+def _timing(start, marks, sizes) -> dict:
+    """Where a study's wall clock went (this process): tracing and lowering the chunk
+    programs (trace_s), the first chunk run here with their compilation, which runs in
+    the background while it is sampled (first_chunk_s), and the trajectories per second
+    of the chunks after it (steady_trajectories_per_s; None with fewer than two chunks).
+    marks: the time the programs were lowered, then the end of each chunk; sizes: each
+    chunk's trajectories (samples x controllers)."""
+    later = marks[-1] - marks[1] if len(marks) > 2 else 0.0
+    return dict(trace_s=marks[0] - start, first_chunk_s=(marks[1] - marks[0]) if len(marks) > 1 else None,
+                steady_trajectories_per_s=sum(sizes[1:]) / later if later > 0 else None)  # fmt: skip
 
 
 def _gather(n_samples, chunks):

@@ -139,7 +139,10 @@ def table(summary: dict) -> str:
         if wc:
             lines.append(f"{'':<10}worst case by gradient: {1e3 * wc['found']:.3f} mrad ({wc['rollouts']} rollouts) "
                          f"against the worst sample's {1e3 * wc['worst_sampled']:.3f} mrad")  # fmt: skip
-    tps = summary.get("trajectories_per_s")
+    tps, timing = summary.get("trajectories_per_s"), summary.get("timing") or {}
     lines.append(f"{summary['n_samples']} samples, {summary['wall_s']:.1f} s, "
                  f"{tps:.0f} trajectories/s" if tps else f"{summary['n_samples']} samples (all resumed from disk)")  # fmt: skip
+    if tps and timing.get("steady_trajectories_per_s"):
+        lines[-1] += (f" (tracing {timing['trace_s']:.1f} s, the first chunk with compilation "
+                      f"{timing['first_chunk_s']:.1f} s, then {timing['steady_trajectories_per_s']:.0f} trajectories/s)")
     return "\n".join(lines)
