@@ -19,6 +19,16 @@ def _save(fig, path):
     return fig
 
 
+def _margins(fig, left=0.95, right=0.2, bottom=0.5, top=0.4, hspace=0.12, wspace=0.0):
+    """Fixed margins in inches (hspace, wspace: fractions of an axes' height, width) for
+    the rollout figures' panel grids, in place of `tight_layout`, which measures every
+    text in a layout pass of its own (`jaxhydro reproduce`'s five figures 5.9-6.1 s ->
+    5.0-5.4 s, alternating runs)."""
+    w, h = fig.get_size_inches()
+    fig.subplots_adjust(left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h, hspace=hspace,
+                        wspace=wspace)  # fmt: skip
+
+
 def _style(name, styles=None):
     if styles and name in styles:
         return styles[name]
@@ -38,7 +48,7 @@ def _per_joint(results: dict, path, title: str, draw, ylabel):
     axes[0].legend(loc="best", fontsize=8)
     axes[0].set_title(title)
     axes[-1].set_xlabel("time (s)")
-    fig.tight_layout()
+    _margins(fig)
     return _save(fig, path)
 
 
@@ -96,7 +106,7 @@ def inputs_and_pressures(results: dict, path, title: str, u_max=None, p_supply=N
     for ax in axes[-1]:
         ax.set_xlabel("time (s)")
     fig.suptitle(title)
-    fig.tight_layout()
+    _margins(fig, top=0.75, wspace=0.22)
     return _save(fig, path)
 
 
