@@ -42,12 +42,16 @@ starts its CPU backend (XLA reads XLA_FLAGS once, when the first computation run
   (reproduce's runs), 3.4x slower at batch 1,024, and results agree to rounding (5e-12
   on reproduce's boundary-layer metrics). So it serves compile-bound work with small
   batches only: `jaxhydro reproduce` and the test suite; the studies keep level 2.
-  (Level 0 with the fusion emitters is far worse: a gradient 75x slower.) And one LLVM
-  module per program (``--xla_cpu_parallel_codegen_split_count=1``): splitting a module
-  to generate its code on several threads cost more than it saved, with one compile per
-  core in the test suite and with reproduce's few programs alike (same-phase pairs,
-  2026-12-17, tenth session: the tuning value-and-gradient of the tests 13.9-14.1 s ->
-  11.2-12.1 s; reproduce 39.1-39.9 s -> 36.1-38.0 s in a slow spell of the VM).
+  (Level 0 with the fusion emitters is far worse: a gradient 75x slower.)
+* One LLVM module per program (``--xla_cpu_parallel_codegen_split_count=1``, in
+  `CPU_FLAGS`): splitting a module to generate its code on several threads cost more
+  than it saved. First seen with `fast_compile` (tenth session, same-phase pairs: the
+  tuning value-and-gradient of the tests 13.9-14.1 s -> 11.2-12.1 s; reproduce
+  39.1-39.9 s -> 36.1-38.0 s); then at level 2 on a 2-core AMD EPYC VM (fifteenth
+  session, alternating runs): a Monte Carlo chunk program (2,000 samples, 2 devices)
+  compiles in 2.5-2.8 s instead of 2.7-3.2 s, the throughput benchmark's rollouts trace
+  and compile in 2.1-3.0 s instead of 2.2-3.3 s (mean of ten 2.37 vs 2.56 s), and run
+  as fast (within the VM's noise).
 
 An unknown flag in XLA_FLAGS is fatal to XLA, so these flags are only passed on
 the jaxlib releases they were checked on (`CHECKED_JAXLIB`); elsewhere
@@ -59,11 +63,12 @@ from __future__ import annotations
 import os
 from importlib import metadata
 
-CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false", "--xla_cpu_prefer_vector_width=512")
+CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false", "--xla_cpu_prefer_vector_width=512",
+             "--xla_cpu_parallel_codegen_split_count=1")
 # XLA_FLAGS only: a backend option, which `jax.jit(compiler_options=)` cannot set
 SMALL_LOOP_FLAGS = ("--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000",
                     "--xla_cpu_experimental_ynn_fusion_type=")
-FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0", "--xla_cpu_parallel_codegen_split_count=1")
+FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0",)
 CHECKED_JAXLIB = ("0.10.",)  # release prefixes on which XLA takes these flags
 
 

@@ -146,6 +146,7 @@ def test_xla_cpu_flags_reach_jit_as_typed_compiler_options():
         pytest.skip("no CPU flags on this backend or jaxlib release")
     assert list(options) == [f.lstrip("-").split("=")[0] for f in _xla.CPU_FLAGS]
     assert options["xla_cpu_use_fusion_emitters"] is False and options["xla_cpu_prefer_vector_width"] == 512
+    assert options["xla_cpu_parallel_codegen_split_count"] == 1
     f = jax.jit(lambda x: jnp.sin(x) * 2.0, compiler_options=options)
     x = jnp.linspace(0.0, 1.0, 37)
     np.testing.assert_allclose(np.asarray(f(x)), np.asarray(jnp.sin(x)) * 2.0, rtol=1e-15)
