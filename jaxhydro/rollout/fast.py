@@ -121,8 +121,10 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
     p_supply = tuple(c.ps for c in kern.joints)
     u_max = kern.u_max
 
-    def observe(k, x, cstate, status, t_stop, acc):
-        """Sample k: control, checks, statistics; also the arm terms at x for RK4."""
+    def observe(k, x, cstate, status, t_stop, acc, valid=True):
+        """Sample k: control, checks, statistics; also the arm terms at x for RK4. Past
+        the horizon (not `valid`) it is taken at k = n_steps and nothing is counted."""
+        k = k if valid is True else jnp.minimum(k, cfg.n_steps)
         t = k * dt
         # P_L computed once (`materialize`): it feeds the checks, the statistics, the record
         # and the first RK4 stage, and XLA fused its chain (the arm's torque) into each of
@@ -140,7 +142,7 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
         # the statistics per joint as (N,) arrays: one carried buffer (and XLA kernel) per
         # statistic, not per statistic and joint (the Monte Carlo period loop: 95 -> 79 kernels)
         alive, status, t_stop, acc = bookkeep(code, t, status, t_stop, acc, jnp.stack(err), jnp.stack(u_cmd),
-                                              jnp.stack(p_l), u_max)  # fmt: skip
+                                              jnp.stack(p_l), u_max, valid)  # fmt: skip
         record = (t, x, q, q_ref, u, info.sigma, p_l)
         return record, alive, terms, u, cstate_new, status, t_stop, acc
 
@@ -155,7 +157,8 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
         """Sample k and the period after it; the sample's record is kept when k
         starts a block of save_every periods."""
         x, cstate, status, t_stop, acc, saved = carry
-        record, alive, terms, u, cstate_new, status, t_stop, acc = observe(k, x, cstate, status, t_stop, acc)
+        valid = k <= cfg.n_steps if final_in_loop else True
+        record, alive, terms, u, cstate_new, status, t_stop, acc = observe(k, x, cstate, status, t_stop, acc, valid)
         x_next = period(x, u, terms)
         keep = lambda new, old: where(alive, new, old)  # freeze a failed run
         starts = jax.lax.rem(k, cfg.save_every) == 0
@@ -166,6 +169,12 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
         carry = _run(step, carry, k0, cfg.save_every, cfg.checkpoint)
         return carry, carry[-1]
 
+    # The final sample (k = n_steps) is the first step of one more block, whose other steps
+    # are masked out, where they waste at most 1 % of the periods: `observe` is then traced
+    # once (the Monte Carlo chunk program: a quarter fewer equations, a fifth less HLO).
+    # Otherwise (save_every near n_steps) it is observed after the scan.
+    final_in_loop = (cfg.save_every - 1) * 100 <= cfg.n_steps
+    n_blocks = cfg.n_steps // cfg.save_every + final_in_loop
     x = tuple(x0[i] for i in range(3 * n))
     cstate = controller.init(jnp.zeros((), dtype), x0, reference)
     t_final = cfg.n_steps * dt
@@ -173,13 +182,12 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
     z = jnp.zeros((), dtype)
     blank = (z, (z,) * (3 * n), (z,) * n, (z,) * n, (z,) * n, jnp.zeros(n, dtype), (z,) * n)  # a record
     carry = batched_like(carry + (blank,), (plant, controller, reference, x0))
-    carry, records = jax.lax.scan(block, carry, jnp.arange(cfg.n_steps // cfg.save_every) * cfg.save_every)
+    carry, records = jax.lax.scan(block, carry, jnp.arange(n_blocks) * cfg.save_every)
     x, cstate, status, t_stop, acc, _ = carry
-    final, _, _, _, _, status, t_stop, acc = observe(cfg.n_steps, x, cstate, status, t_stop, acc)
-    join = lambda a, b: jnp.concatenate([a, jnp.asarray(b)[None]])
-    t, xs, q, q_ref, u, sigma, p_l = (
-        jnp.stack(_map(join, a, b), -1) if isinstance(a, tuple) else join(a, b) for a, b in zip(records, final)
-    )
+    if not final_in_loop:
+        final, _, _, _, _, status, t_stop, acc = observe(cfg.n_steps, x, cstate, status, t_stop, acc)
+        records = _map(lambda a, b: jnp.concatenate([a, jnp.asarray(b)[None]]), records, final)
+    t, xs, q, q_ref, u, sigma, p_l = (jnp.stack(a, -1) if isinstance(a, tuple) else a for a in records)
     return SimResult(
         t=t, x=xs, q=q, q_ref=q_ref, u=u, sigma=sigma, load_pressure=p_l,
         status=status, t_stop=t_stop, summary=acc.summary(plant.input_limit),

@@ -183,11 +183,12 @@ def sample_check(x, q_err, p_l, p_supply, max_error):
     )
 
 
-def bookkeep(code, t, status, t_stop, acc: Acc, err, u_cmd, p_l, u_max):
+def bookkeep(code, t, status, t_stop, acc: Acc, err, u_cmd, p_l, u_max, valid=True):
     """Fold one sample's check into (alive, status, t_stop, acc): the first failure
-    sets status and t_stop; statistics count only samples before it."""
-    first_failure = (status == Status.FINISHED) & (code != Status.FINISHED)
-    alive = (status == Status.FINISHED) & (code == Status.FINISHED)
+    sets status and t_stop; statistics count only samples before it. A sample that is
+    not `valid` (past the horizon) changes nothing and is not alive."""
+    first_failure = (status == Status.FINISHED) & (code != Status.FINISHED) & valid
+    alive = (status == Status.FINISHED) & (code == Status.FINISHED) & valid
     status = where(first_failure, code, status)
     t_stop = where(first_failure, t, t_stop)
     return alive, status, t_stop, acc.update(alive, err, u_cmd, p_l, u_max)
