@@ -105,6 +105,12 @@ def test_default_pismc_tracks_and_sigma_starts_at_zero(plant10, pismc):
     assert compiles == []
     np.testing.assert_allclose(dec.q, res.q[::10], rtol=0, atol=1e-14)
     np.testing.assert_allclose(dec.summary.rms_error, res.summary.rms_error, rtol=1e-12)
+    # the final sample is observed in the loop (save_every 1 and 10) or after it (save_every
+    # near n_steps): the two ways agree
+    ends = jh.simulate(plant10, pismc, REF, save_every=3000)
+    np.testing.assert_allclose(ends.q, res.q[::3000], rtol=0, atol=1e-14)
+    for name in ("rms_error", "max_error", "u_total_variation", "peak_load_pressure"):
+        np.testing.assert_allclose(getattr(ends.summary, name), getattr(res.summary, name), rtol=1e-12)
 
 
 def test_plant_steps_are_converged(plant10, pismc):
