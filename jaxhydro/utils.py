@@ -1,6 +1,8 @@
 """Small pytree helpers, and compiling several programs at once."""
 
 import concurrent.futures
+import contextlib
+import gc
 import os
 
 import jax
@@ -61,16 +63,33 @@ def batched_like(tree, inputs):
     return jax.tree_util.tree_map(lambda a: a + zero.astype(jnp.result_type(a)), tree)
 
 
+@contextlib.contextmanager
+def gc_paused():
+    """Python's cyclic garbage collector off inside the block (as it was after): tracing a
+    rollout allocates millions of objects, and the collector's passes over them cost a
+    sixth of a Monte Carlo chunk program's trace (0.72-0.76 s -> 0.59-0.64 s, AMD VM).
+    Tracing's garbage is freed by reference counting; cycles wait for the next pass."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
+
+
 def start_compiling(lowerings, workers: int | None = None) -> list:
     """Hand jitted programs to XLA on `workers` threads (default: one per core), each as
     soon as it is lowered, and return at once: `lowerings` yields `jax.stages.Lowered`
     objects (e.g. a generator of ``f.lower(*args)``), traced and lowered in the caller's
-    thread (tracing holds the GIL), so the next program is traced while the last compiles
-    (XLA releases the GIL). Returns one function per program that waits for it and
-    returns it compiled (re-raising what its compilation raised). Calls that follow with
-    arguments of the same shapes find their programs compiled (JAX's caches)."""
+    thread (tracing holds the GIL; the garbage collector paused, `gc_paused`), so the next
+    program is traced while the last compiles (XLA releases the GIL). Returns one function
+    per program that waits for it and returns it compiled (re-raising what its compilation
+    raised). Calls that follow with arguments of the same shapes find their programs
+    compiled (JAX's caches)."""
     pool = concurrent.futures.ThreadPoolExecutor(workers or os.cpu_count() or 1, thread_name_prefix="jaxhydro-compile")
-    futures = [pool.submit(lowered.compile) for lowered in lowerings]
+    with gc_paused():
+        futures = [pool.submit(lowered.compile) for lowered in lowerings]
     pool.shutdown(wait=False)  # its threads end with the compilations
     return [future.result for future in futures]
 

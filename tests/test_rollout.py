@@ -270,3 +270,23 @@ def test_bounds_over_all_sign_patterns_contain_the_closed_loop_ones(plant0, pism
     assert np.all(every.mu_per_payload <= closed.mu_per_payload + 1e-15)
     assert np.all(every.mu_per_payload < closed.mu_per_payload)  # mu depends on sgn(U) (P_L in B_r)
     assert float(closed.mu_per_payload[1]) < float(closed.mu_per_payload[0])  # designed at 0 kg: 10 kg erodes mu
+
+
+def test_gc_paused_restores_the_collector_state_even_on_error():
+    """`utils.gc_paused` (around tracing in `start_compiling`): the collector is off inside
+    and as it was after, also when the block raises or it was off before."""
+    import gc
+
+    from jaxhydro.utils import gc_paused
+
+    was = gc.isenabled()
+    try:
+        for before in (True, False):
+            (gc.enable if before else gc.disable)()
+            with pytest.raises(RuntimeError):
+                with gc_paused():
+                    assert not gc.isenabled()
+                    raise RuntimeError
+            assert gc.isenabled() == before
+    finally:
+        (gc.enable if was else gc.disable)()

@@ -142,7 +142,7 @@ def compile_in_background(program, shapes: dict, devices=None):
     k += (-k) % len(devices)  # run_batch pads to a multiple of the devices
     dtype = jnp.result_type(float)
     args = {n: jax.ShapeDtypeStruct((k,) + tuple(s[1:]), dtype, sharding=_sharding(k, devices)) for n, s in shapes.items()}
-    return start_compiling([program.trace(args).lower()], workers=1)[0]
+    return start_compiling((program.trace(args).lower() for _ in range(1)), workers=1)[0]
 
 
 def in_chunks(fn, draws: dict, chunk: int):
