@@ -47,7 +47,7 @@ import numpy as np
 from ..controller import AbstractController
 from ..kernels.arm import ArmSpec, UnsupportedArm
 from ..plant import AbstractPlant, Plant
-from ..utils import compile_concurrently
+from ..utils import compile_concurrently, gc_paused
 from .fast import simulate_fast
 from .reference import RK4, simulate_reference
 from .results import SimResult, Status, Summary
@@ -205,10 +205,12 @@ def compile_ahead(runs, workers: int | None = None) -> None:
 def run_prepared(plant, controller, reference, x0, max_error, cfg, spec):
     """The rollout of settings checked by `_prepare`: the fast loop where the kernel applies
     (spec) in sampled mode; else the reference loop, or the continuous loop (on the kernel's
-    right-hand side where spec is given)."""
-    if spec is not None and cfg.mode == "sampled":
-        return simulate_fast(plant, controller, reference, x0, max_error, cfg, spec)
-    return simulate_reference(plant, controller, reference, x0, max_error, cfg, spec)
+    right-hand side where spec is given). The garbage collector is paused meanwhile
+    (`utils.gc_paused`): a call that traces (the first, or any under a user's jit or vmap)
+    traces faster."""
+    program = simulate_fast if spec is not None and cfg.mode == "sampled" else simulate_reference
+    with gc_paused():
+        return program(plant, controller, reference, x0, max_error, cfg, spec)
 
 
 def _prepare(plant, controller, reference, t_final, dt, *, substeps=1, mode="sampled", x0=None, save_every=1,
