@@ -205,10 +205,15 @@ def compile_ahead(runs, workers: int | None = None) -> None:
 def run_prepared(plant, controller, reference, x0, max_error, cfg, spec):
     """The rollout of settings checked by `_prepare`: the fast loop where the kernel applies
     (spec) in sampled mode; else the reference loop, or the continuous loop (on the kernel's
-    right-hand side where spec is given). The garbage collector is paused meanwhile
-    (`utils.gc_paused`): a call that traces (the first, or any under a user's jit or vmap)
-    traces faster."""
+    right-hand side where spec is given). Under a user's transformation (any argument a
+    tracer: jit, vmap, grad) the loop is traced inline, not as a jitted function of its own
+    that vmap would batch in a second pass: the Monte Carlo chunk program 3,488 -> 3,072
+    jaxpr equations and its compile 2.1-2.2 -> 1.95-2.1 s, `jit(vmap(simulate))` at batch
+    1,024 1.29-1.40 -> 1.23-1.28 s (AMD VM, alternating). The garbage collector is paused
+    meanwhile (`utils.gc_paused`): a call that traces traces faster."""
     program = simulate_fast if spec is not None and cfg.mode == "sampled" else simulate_reference
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves((plant, controller, reference, x0))):
+        program = program.__wrapped__  # the function under equinox's jit
     with gc_paused():
         return program(plant, controller, reference, x0, max_error, cfg, spec)
 
