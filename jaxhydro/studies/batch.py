@@ -142,6 +142,7 @@ def compile_in_background(program, shapes: dict, devices=None):
     k += (-k) % len(devices)  # run_batch pads to a multiple of the devices
     dtype = jnp.result_type(float)
     args = {n: jax.ShapeDtypeStruct((k,) + tuple(s[1:]), dtype, sharding=_sharding(k, devices)) for n, s in shapes.items()}
+    # a generator: start_compiling traces and lowers it with the garbage collector paused
     return start_compiling((program.trace(args).lower() for _ in range(1)), workers=1)[0]
 
 
