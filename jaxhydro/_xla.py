@@ -26,7 +26,7 @@ starts its CPU backend (XLA reads XLA_FLAGS once, when the first computation run
   `jax.jit(compiler_options=)` cannot set): XLA's thunk runtime runs every fused kernel of
   a loop body as a task of its own, ~0.1-0.3 us each, and the rollout's period is ~180
   kernels forward (~1,200 in reverse), so small batches ran on that overhead alone.
-  `xla_cpu_small_while_loop_byte_threshold` (raised from its default to 3e8 bytes per
+  `xla_cpu_small_while_loop_byte_threshold` (raised from its default to 1e9 bytes per
   iteration) lets XLA compile a whole while loop into one kernel, where the loop holds no
   library call: no Eigen dot (hence `kernels.scalar.materialize`'s sum form under these
   flags) and no YNNPACK fusion (``--xla_cpu_experimental_ynn_fusion_type=`` empty: off).
@@ -34,16 +34,7 @@ starts its CPU backend (XLA reads XLA_FLAGS once, when the first computation run
   rollout at batch 1 on one device 0.085-0.11 s -> 0.0065-0.0097 s; at batch 64 0.33-0.41 s
   -> 0.14-0.15 s; at batch 1,024 2.30-2.44 s -> 1.63-1.72 s (same-phase pairs); results
   equal to the printed digits, and the boundary-layer runs of `jaxhydro reproduce` to
-  1e-9 (its chattering runs, chaotic, differ by rounding as before). The threshold is
-  3e8 bytes, not 1e9 (fifteenth session, 2-core AMD EPYC VM, alternating runs): the
-  largest loops of a gradient program (above 3e8 bytes per iteration at batch 64 over
-  1 s, where the loops over stacked residuals live) ran slower as one kernel, and as
-  separate tasks one `jaxhydro tune` step (batch 64 on 2 devices, 3 s) takes 0.18-0.21 s
-  instead of 0.29 s (`python -m benchmarks tuning_step`: 5.0-5.4x its forward pass
-  instead of 7.0x; the segments 0.20-0.22 s instead of 0.34-0.41 s), the 1 s gradient of
-  the benchmark 85-92 ms instead of 142 ms at the same forward time; the Monte Carlo
-  chunk program and the rollout throughput as fast as at 1e9 (at 1e8 the chunk program
-  lost ~5 %, at 1e6 the gradient 119 ms).
+  1e-9 (its chattering runs, chaotic, differ by rounding as before).
 * `fast_compile`: besides, LLVM's optimisation level 0 for the machine code
   (``--xla_backend_optimization_level=0``): programs compile another 20-30 % faster
   (a tuning value-and-gradient 16.4 s -> 13.2 s, a forward rollout 4.4 s -> 3.0 s,
@@ -75,7 +66,7 @@ from importlib import metadata
 CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false", "--xla_cpu_prefer_vector_width=512",
              "--xla_cpu_parallel_codegen_split_count=1")
 # XLA_FLAGS only: a backend option, which `jax.jit(compiler_options=)` cannot set
-SMALL_LOOP_FLAGS = ("--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=300000000",
+SMALL_LOOP_FLAGS = ("--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000",
                     "--xla_cpu_experimental_ynn_fusion_type=")
 FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0",)
 CHECKED_JAXLIB = ("0.10.",)  # release prefixes on which XLA takes these flags
