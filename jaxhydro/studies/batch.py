@@ -18,7 +18,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from .. import _xla
 from ..kernels.arm import ArmSpec, UnsupportedArm
 from ..rollout import _prepare, run_prepared
-from ..utils import start_compiling
+from ..utils import gc_paused, start_compiling
 from . import parameters
 
 PER_JOINT_METRICS = ("rms_error", "max_error", "rms_u", "u_total_variation", "peak_load_pressure", "time_at_limit")
@@ -142,8 +142,9 @@ def compile_in_background(program, shapes: dict, devices=None):
     k += (-k) % len(devices)  # run_batch pads to a multiple of the devices
     dtype = jnp.result_type(float)
     args = {n: jax.ShapeDtypeStruct((k,) + tuple(s[1:]), dtype, sharding=_sharding(k, devices)) for n, s in shapes.items()}
-    # a generator: start_compiling traces and lowers it with the garbage collector paused
-    return start_compiling((program.trace(args).lower() for _ in range(1)), workers=1)[0]
+    with gc_paused():
+        lowered = program.trace(args).lower()
+    return start_compiling([lowered], workers=1)[0]
 
 
 def in_chunks(fn, draws: dict, chunk: int):
