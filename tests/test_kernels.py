@@ -169,20 +169,35 @@ def test_sincos_equals_sin_and_cos_with_their_derivatives():
 
 def test_materialize_forms_are_the_identity_and_differentiate_alike(monkeypatch):
     """kernels.scalar.materialize, in both its forms (the identity product; the sum with
-    zeros that the small-loop XLA flags call for, `jaxhydro._xla.small_loops`), returns its
-    values unchanged under vmap and jit, and passes cotangents through unchanged."""
+    zeros that the small-loop XLA flags call for at batches under PRODUCT_FORM_BATCH,
+    `jaxhydro._xla.small_loops`), returns its values unchanged unbatched, under vmap and
+    jit, and passes tangents and cotangents through unchanged; the form follows the flags
+    and the vmapped batch (a dot in the program or none)."""
     from jaxhydro import _xla
-    from jaxhydro.kernels.scalar import materialize
+    from jaxhydro.kernels import scalar
 
-    x = jnp.asarray(np.random.default_rng(1).normal(size=(3, 16)))
-    f = lambda a, b, c: sum(v * w for v, w in zip(materialize((a, b, c)), (1.0, 2.0, 3.0)))
+    big = scalar.PRODUCT_FORM_BATCH
+    w = (1.0, 2.0, 3.0)
+    f = lambda a, b, c: sum(v * wi for v, wi in zip(scalar.materialize((a, b, c)), w))
     for flags in ("", " ".join(_xla.SMALL_LOOP_FLAGS)):
         monkeypatch.setenv("XLA_FLAGS", flags)
         assert _xla.small_loops() == bool(flags)
-        out = jax.jit(jax.vmap(lambda a, b, c: materialize((a, b, c))))(*x)
-        np.testing.assert_array_equal(np.stack(out), np.asarray(x))
-        grads = jax.vmap(jax.grad(f, argnums=(0, 1, 2)))(*x)
-        np.testing.assert_array_equal(np.stack(grads), np.broadcast_to([[1.0], [2.0], [3.0]], (3, 16)))
+        for batch in (1, big - 1, big):
+            x = jnp.asarray(np.random.default_rng(batch).normal(size=(3, batch)))
+            fn = jax.vmap(lambda a, b, c: scalar.materialize((a, b, c)))
+            out = jax.jit(fn)(*x)
+            np.testing.assert_array_equal(np.stack(out), np.asarray(x))
+            dots = str(jax.make_jaxpr(fn)(*x)).count("dot_general")
+            assert dots == (0 if flags and batch < big else 1), (flags, batch)
+            grads = jax.vmap(jax.grad(f, argnums=(0, 1, 2)))(*x)
+            np.testing.assert_array_equal(np.stack(grads), np.broadcast_to(np.array(w)[:, None], (3, batch)))
+            grad_of_mean = jax.grad(lambda x: jnp.mean(jax.vmap(f)(*x)))(x)
+            np.testing.assert_allclose(grad_of_mean, np.broadcast_to(np.array(w)[:, None], (3, batch)) / batch, rtol=1e-15)
+            _, tangent = jax.jvp(jax.vmap(f), tuple(x), tuple(jnp.ones_like(x)))
+            np.testing.assert_array_equal(tangent, np.full(batch, sum(w)))
+        scalars = tuple(jnp.asarray(v) for v in (0.5, -1.0, 2.0))
+        assert [float(v) for v in scalar.materialize(scalars)] == [0.5, -1.0, 2.0]
+        assert float(jax.grad(f)(*scalars)) == w[0]
 
 
 def test_generated_closed_form_for_a_new_arm(tmp_path, rng, monkeypatch):

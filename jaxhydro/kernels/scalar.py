@@ -20,6 +20,7 @@ import numbers
 
 import jax
 import jax.numpy as jnp
+from jax.custom_batching import custom_vmap
 
 from .._xla import small_loops
 
@@ -158,6 +159,51 @@ def spd_solve(a, b):
 
 
 
+# the vmapped batch from which `materialize` takes its product form under the small-loop
+# flags; measured on the 2-core AMD VM (sixteenth session, 1 s gradient benchmark, one
+# device): the sum form is faster at batches 1 and 8 (gradient 6.7 vs 10.8 ms, 22.5 vs
+# 33.9 ms; forward 1.2 vs 1.9, 3.1 vs 5.3 ms), the product form from 16 (gradient 31 vs
+# 45 ms at 16, 54 vs 74 at 32, 89 vs 146 at 64, 207 vs 336 at 128; forward alike or faster)
+PRODUCT_FORM_BATCH = 16
+
+
+def _sum_form(values):
+    stacked = jnp.stack(values)
+    out = jnp.sum(jnp.stack([stacked, jnp.zeros_like(stacked)]), axis=0)
+    return tuple(out[i] for i in range(len(values)))
+
+
+def _product_form(values):
+    stacked = jnp.stack(values)
+    out = jnp.eye(len(values), dtype=stacked.dtype) @ stacked
+    return tuple(out[i] for i in range(len(values)))
+
+
+@custom_vmap
+def _barrier(values):
+    return (_sum_form if small_loops() else _product_form)(values)
+
+
+@_barrier.def_vmap
+def _barrier_vmap(axis_size, in_batched, values):
+    """Under vmap: each value a (B,) array, so the stack is (k, B), the batch last."""
+    if not all(in_batched[0]):
+        values = tuple(v if b else jnp.broadcast_to(v, (axis_size,)) for v, b in zip(values, in_batched[0]))
+    small = small_loops() and axis_size < PRODUCT_FORM_BATCH
+    out = (_sum_form if small else _product_form)(values)
+    return out, (True,) * len(values)
+
+
+@jax.custom_jvp
+def _identity(values):
+    return _barrier(values)
+
+
+@_identity.defjvp
+def _identity_jvp(primals, tangents):
+    return _identity(primals[0]), tangents[0]
+
+
 def materialize(values):
     """The traced scalars `values` (a tuple) computed here, once.
 
@@ -168,17 +214,14 @@ def materialize(values):
     (B, k) array in cache). An optimization barrier would say the same, but XLA's
     CPU pipeline removes barriers before fusion. The operation: a product with the
     identity matrix, or where XLA runs small loops as one kernel
-    (`jaxhydro._xla.small_loops`, the CLI's default) a sum with zeros: XLA calls
-    Eigen for the product at batches of 8 and more, and a loop with an Eigen call
-    is not made one kernel; without those flags XLA hands the sum to YNNPACK, 50 %
-    slower at batch 1,024.
+    (`jaxhydro._xla.small_loops`, the CLI's default) and the vmapped batch is under
+    `PRODUCT_FORM_BATCH` (a `custom_vmap` rule reads it), a sum with zeros: a loop
+    with a library call (Eigen's dot) is not made one kernel, which costs small
+    batches; from batch 16 the product runs faster, forward and far more in reverse
+    mode. Without the small-loop flags XLA hands the sum to YNNPACK, 50 % slower at
+    batch 1,024. Its derivative is the identity (`custom_jvp`), in every form.
     """
-    stacked = jnp.stack(values)
-    if small_loops():
-        out = jnp.sum(jnp.stack([stacked, jnp.zeros_like(stacked)]), axis=0)
-    else:
-        out = jnp.eye(len(values), dtype=stacked.dtype) @ stacked
-    return tuple(out[i] for i in range(len(values)))
+    return _identity(tuple(values))
 
 
 # sin and cos together: fdlibm's kernels on [-pi/4, pi/4] after a three-part Cody-Waite
