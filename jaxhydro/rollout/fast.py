@@ -36,17 +36,20 @@ _RK4_NODES = (0.5, 0.5, 1.0)  # stages 2-4 start at x + node * h * k_previous
 _RK4_WEIGHTS = (1 / 6, 1 / 3, 1 / 3, 1 / 6)
 
 
-def rk4_period(kern: PlantKernel, x, u, h, first_terms, remat_stages: bool = False):
+def rk4_period(kern: PlantKernel, x, u, h, first_terms):
     """One classic RK4 step of length h under the held input u; the first stage
     reuses `first_terms` (= kern.terms(x), computed for the sample anyway).
 
     Stages 2-4 run as a loop of three: XLA compiles the right-hand side once
     (its fusion would otherwise duplicate work across unrolled stages, and the
-    compile time triples), at no cost in speed. `remat_stages`: reverse mode
-    stores each stage's carry, not its ~125 intermediates, and recomputes the
-    stage (`python -m benchmarks gradient`: with the sqrt(n) segments, the
-    gradient 9.9x -> 8.3x the forward pass at 1 s, 11.1x -> 8.7x at 3 s, memory
-    2.5x less; with per-step rematerialisation it is slower, 6.2x -> 8.3x)."""
+    compile time triples), at no cost in speed. Reverse mode stores each stage's
+    carry, not its ~125 intermediates, and recomputes the stage (`jax.checkpoint`,
+    nothing saveable; a no-op without differentiation): the gradient programs
+    compile 20-30 % faster and run as fast (AMD VM, sixteenth session, the two
+    programs in one process, timed in alternation: the 1 s gradient benchmark at
+    batch 64 compiles in 15.9 s instead of 20.4 s, at 3 s in 17.8 s instead of
+    25.5 s, at batch 1 15.4 instead of 17.5 s; run time 97 vs 100 ms, 298 vs 356 ms,
+    10.3 vs 10.4 ms, minima), and with the sqrt(n) segments they also store 2.5x less."""
     k1 = kern.xdot(x, u, first_terms)
     dtype = jnp.result_type(h, x[0])
     nodes, weights = jnp.asarray(_RK4_NODES, dtype), jnp.asarray(_RK4_WEIGHTS[1:], dtype)
@@ -56,8 +59,7 @@ def rk4_period(kern: PlantKernel, x, u, h, first_terms, remat_stages: bool = Fal
         k = kern.rhs(tuple(a + nodes[i] * h * b for a, b in zip(x, k)), u)
         return k, tuple(t + weights[i] * b for t, b in zip(total, k))
 
-    if remat_stages:
-        stage = jax.checkpoint(stage, policy=jax.checkpoint_policies.nothing_saveable)
+    stage = jax.checkpoint(stage, policy=jax.checkpoint_policies.nothing_saveable)
     _, total = jax.lax.fori_loop(0, 3, stage, (k1, tuple(_RK4_WEIGHTS[0] * b for b in k1)))
     return tuple(a + h * t for a, t in zip(x, total))
 
@@ -74,8 +76,8 @@ def _run(step, carry, k_start, count: int, checkpoint: bool):
     mode stores each step's carry and recomputes the step (`jax.checkpoint`, nothing
     saveable): ~140 B per sample and step instead of the ~4.5 KB of every intermediate,
     and the backward pass is faster for it (`python -m benchmarks tuning_step`: a tuning
-    step 0.78 s, against 1.07 s with the segments below; with their RK4 stages also
-    rematerialised, `rk4_period(remat_stages=True)`, the segments take 0.72 s, this 0.74 s). With `checkpoint`: about
+    step 0.78 s, against 1.07 s with the segments below, Intel VM, before the RK4 stages
+    were rematerialised in both schemes, `rk4_period`). With `checkpoint`: about
     sqrt(count) rematerialised segments of about sqrt(count) steps, so reverse mode
     stores O(sqrt(count)) states (besides one per saved block, like the records). The
     segments tile the count exactly where a divisor allows (1000 = 40 x 25, 3000 =
@@ -147,7 +149,7 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
         return record, alive, terms, u, cstate_new, status, t_stop, acc
 
     def period(x, u, terms):
-        rk4 = lambda y, y_terms: rk4_period(kern, y, u, h, y_terms, remat_stages=cfg.checkpoint)
+        rk4 = lambda y, y_terms: rk4_period(kern, y, u, h, y_terms)
         x = rk4(x, terms)
         if cfg.substeps > 1:
             x = jax.lax.fori_loop(1, cfg.substeps, lambda _, y: rk4(y, kern.terms(y)), x)
