@@ -29,8 +29,7 @@ starts its CPU backend (XLA reads XLA_FLAGS once, when the first computation run
   `xla_cpu_small_while_loop_byte_threshold` (raised from its default to 1e9 bytes per
   iteration) lets XLA compile a whole while loop into one kernel, where the loop holds no
   library call: no Eigen dot (hence `kernels.scalar.materialize`'s sum form under these
-  flags at vmapped batches under 16; from 16 its product form runs faster, most of all in
-  reverse mode) and no YNNPACK fusion (``--xla_cpu_experimental_ynn_fusion_type=`` empty: off).
+  flags) and no YNNPACK fusion (``--xla_cpu_experimental_ynn_fusion_type=`` empty: off).
   Measured on the 2-core Intel VM (twelfth session, VM phases vary by +-30 %): the 3 s
   rollout at batch 1 on one device 0.085-0.11 s -> 0.0065-0.0097 s; at batch 64 0.33-0.41 s
   -> 0.14-0.15 s; at batch 1,024 2.30-2.44 s -> 1.63-1.72 s (same-phase pairs); results
@@ -90,8 +89,7 @@ def default_flags(devices: int | None = None, fast_compile: bool = False) -> str
 
 def small_loops() -> bool:
     """Whether XLA runs with `SMALL_LOOP_FLAGS` (read from XLA_FLAGS, which XLA reads once):
-    `jaxhydro.kernels.scalar.materialize` takes the form that keeps a loop one kernel at
-    small batches."""
+    `jaxhydro.kernels.scalar.materialize` takes the form that keeps a loop one kernel."""
     flags = os.environ.get("XLA_FLAGS", "").split()
     return all(f in flags for f in SMALL_LOOP_FLAGS)
 

@@ -169,26 +169,30 @@ def test_sincos_equals_sin_and_cos_with_their_derivatives():
 
 def test_materialize_forms_are_the_identity_and_differentiate_alike(monkeypatch):
     """kernels.scalar.materialize, in both its forms (the identity product; the sum with
-    zeros that the small-loop XLA flags call for at batches under PRODUCT_FORM_BATCH,
-    `jaxhydro._xla.small_loops`), returns its values unchanged unbatched, under vmap and
-    jit, and passes tangents and cotangents through unchanged; the form follows the flags
-    and the vmapped batch (a dot in the program or none)."""
+    zeros that the small-loop XLA flags call for, `jaxhydro._xla.small_loops`), returns
+    its values unchanged unbatched, under vmap (batched or not) and jit, and passes
+    tangents and cotangents through unchanged; the form follows the flags (a dot in the
+    program or none), and under vmap the stack is (k, B), the batch last."""
     from jaxhydro import _xla
     from jaxhydro.kernels import scalar
 
-    big = scalar.PRODUCT_FORM_BATCH
     w = (1.0, 2.0, 3.0)
     f = lambda a, b, c: sum(v * wi for v, wi in zip(scalar.materialize((a, b, c)), w))
     for flags in ("", " ".join(_xla.SMALL_LOOP_FLAGS)):
         monkeypatch.setenv("XLA_FLAGS", flags)
         assert _xla.small_loops() == bool(flags)
-        for batch in (1, big - 1, big):
+        for batch in (1, 16):
             x = jnp.asarray(np.random.default_rng(batch).normal(size=(3, batch)))
             fn = jax.vmap(lambda a, b, c: scalar.materialize((a, b, c)))
             out = jax.jit(fn)(*x)
             np.testing.assert_array_equal(np.stack(out), np.asarray(x))
             dots = str(jax.make_jaxpr(fn)(*x)).count("dot_general")
-            assert dots == (0 if flags and batch < big else 1), (flags, batch)
+            assert dots == (0 if flags else 1), (flags, batch)
+            if batch > 3:  # the stack (k, B) = (3, batch), never (batch, 3)
+                text = str(jax.make_jaxpr(fn)(*x))
+                assert f"[3,{batch}]" in text and f"[{batch},3]" not in text
+            mixed = jax.vmap(lambda a, b, c: scalar.materialize((a, b, c)), in_axes=(0, None, 0))(x[0], x[1, 0], x[2])
+            np.testing.assert_array_equal(np.stack(mixed), np.stack([x[0], np.full(batch, x[1, 0]), x[2]]))
             grads = jax.vmap(jax.grad(f, argnums=(0, 1, 2)))(*x)
             np.testing.assert_array_equal(np.stack(grads), np.broadcast_to(np.array(w)[:, None], (3, batch)))
             grad_of_mean = jax.grad(lambda x: jnp.mean(jax.vmap(f)(*x)))(x)

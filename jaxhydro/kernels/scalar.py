@@ -159,14 +159,6 @@ def spd_solve(a, b):
 
 
 
-# the vmapped batch from which `materialize` takes its product form under the small-loop
-# flags; measured on the 2-core AMD VM (sixteenth session, 1 s gradient benchmark, one
-# device): the sum form is faster at batches 1 and 8 (gradient 6.7 vs 10.8 ms, 22.5 vs
-# 33.9 ms; forward 1.2 vs 1.9, 3.1 vs 5.3 ms), the product form from 16 (gradient 31 vs
-# 45 ms at 16, 54 vs 74 at 32, 89 vs 146 at 64, 207 vs 336 at 128; forward alike or faster)
-PRODUCT_FORM_BATCH = 16
-
-
 def _sum_form(values):
     stacked = jnp.stack(values)
     out = jnp.sum(jnp.stack([stacked, jnp.zeros_like(stacked)]), axis=0)
@@ -179,19 +171,18 @@ def _product_form(values):
     return tuple(out[i] for i in range(len(values)))
 
 
-@custom_vmap
-def _barrier(values):
+def _barrier_form(values):
     return (_sum_form if small_loops() else _product_form)(values)
+
+
+_barrier = custom_vmap(_barrier_form)
 
 
 @_barrier.def_vmap
 def _barrier_vmap(axis_size, in_batched, values):
-    """Under vmap: each value a (B,) array, so the stack is (k, B), the batch last."""
-    if not all(in_batched[0]):
-        values = tuple(v if b else jnp.broadcast_to(v, (axis_size,)) for v, b in zip(values, in_batched[0]))
-    small = small_loops() and axis_size < PRODUCT_FORM_BATCH
-    out = (_sum_form if small else _product_form)(values)
-    return out, (True,) * len(values)
+    """Under vmap: each value a (B,) array, stacked here as (k, B), the batch last."""
+    values = tuple(v if b else jnp.broadcast_to(v, (axis_size,)) for v, b in zip(values, in_batched[0]))
+    return _barrier_form(values), (True,) * len(values)
 
 
 @jax.custom_jvp
@@ -211,15 +202,15 @@ def materialize(values):
     counts sin and cos as cheap: a cos shared by twenty expressions is computed
     twenty times. Passing the values through an operation XLA does not fuse into
     its consumers makes them computed once and read from memory (under vmap: one
-    (B, k) array in cache). An optimization barrier would say the same, but XLA's
-    CPU pipeline removes barriers before fusion. The operation: a product with the
-    identity matrix, or where XLA runs small loops as one kernel
-    (`jaxhydro._xla.small_loops`, the CLI's default) and the vmapped batch is under
-    `PRODUCT_FORM_BATCH` (a `custom_vmap` rule reads it), a sum with zeros: a loop
-    with a library call (Eigen's dot) is not made one kernel, which costs small
-    batches; from batch 16 the product runs faster, forward and far more in reverse
-    mode. Without the small-loop flags XLA hands the sum to YNNPACK, 50 % slower at
-    batch 1,024. Its derivative is the identity (`custom_jvp`), in every form.
+    (k, B) array in cache, the batch last: a `custom_vmap` rule stacks them so;
+    vmap's own batching of the stack put the batch first, and the gradient at
+    batch 64 ran 1.5x slower for it). An optimization barrier would say the same,
+    but XLA's CPU pipeline removes barriers before fusion. The operation: a sum
+    with zeros where XLA runs small loops as one kernel (`jaxhydro._xla.small_loops`,
+    the CLI's default: a library call, such as Eigen's dot, would keep a loop from
+    being one kernel), else a product with the identity matrix (without those flags
+    XLA hands the sum to YNNPACK, 50 % slower at batch 1,024). Its derivative is the
+    identity (`custom_jvp`: forward and reverse mode).
     """
     return _identity(tuple(values))
 

@@ -1,0 +1,93 @@
+"""python -m benchmarks.ab OTHER_FAST_PY [options]: the current `jaxhydro/rollout/fast.py`
+against another version of it, both compiled in one process and timed in alternation.
+
+On a VM whose speed drifts by tens of percent within minutes, runs in separate processes
+compare badly; here both versions' programs run in turn in the same process, so they share
+the machine's phase. OTHER_FAST_PY is a file, e.g. the last commit's:
+
+    git show HEAD:jaxhydro/rollout/fast.py > /tmp/fast_head.py
+    python -m benchmarks.ab /tmp/fast_head.py --case gains --batch 64 --horizon 1
+
+Cases: `gains`, the gradient benchmark's cost (mean RMS error of a batch of payloads, PISMC
+designed from (poles, log gammas, log delta), one device) and its gradient; `tuning`, one
+step of `jaxhydro tune` (`tuning.value_and_grad` and `tuning.forward` of the default
+objective, the batch sharded over every device). Prints each program's trace + compile
+time, the largest relative difference between the versions' results, and the minimum and
+median of the timed runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import sys
+import time
+
+from jaxhydro import _xla
+
+
+def _load(path):
+    spec = importlib.util.spec_from_file_location("jaxhydro.rollout._fast_other", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m benchmarks.ab", description=__doc__.split("\n")[0])
+    p.add_argument("other", help="path of the other version of jaxhydro/rollout/fast.py")
+    p.add_argument("--case", choices=("gains", "tuning"), default="gains", help="what to compile and time (default: %(default)s)")
+    p.add_argument("--batch", type=int, default=64, help="samples (default: %(default)s)")
+    p.add_argument("--horizon", type=float, default=1.0, help="rollout horizon in s (default: %(default)s)")
+    p.add_argument("--only", choices=("forward", "gradient"), help="compile and time only this program")
+    p.add_argument("--repeats", type=int, default=10, help="timed runs of each program (default: %(default)s)")
+    args = p.parse_args(argv)
+    if args.batch < 1 or args.horizon <= 0 or args.repeats < 1:
+        p.error("--batch and --repeats must be >= 1 and --horizon > 0")
+    _xla.set_default_flags()
+
+    import jax
+    import numpy as np
+
+    jax.config.update("jax_enable_x64", True)
+    import jaxhydro.rollout as rollout
+
+    from . import common, suite
+
+    other = _load(args.other)
+    if args.case == "gains":
+        arguments = (suite.THETA0, suite.payloads(args.batch))
+        make = lambda: {"forward": suite.gains_cost(args.horizon, False)} | {"gradient": jax.grad(suite.gains_cost(args.horizon, False))}
+    else:
+        import jaxhydro as jh
+        from jaxhydro.reproduce import PAPER_MOTION
+        from jaxhydro.studies import Uncertainty, tuning
+
+        ref, plant, unc = jh.CycloidalReference(**PAPER_MOTION), jh.default_plant(), Uncertainty.paper_default()
+        g0 = tuning.initial_gains("pismc", plant, ref)
+        arguments = (g0, tuning.evaluation_draws(unc, plant, 0, args.batch))
+        objective = tuning.make_objective(plant, g0, ref, unc, t_final=args.horizon, checkpoint=False)
+        make = lambda: {"forward": lambda g, d: tuning.forward.__wrapped__(objective, g, d),
+                        "gradient": lambda g, d: tuning.value_and_grad.__wrapped__(objective, g, d)}  # fmt: skip
+    programs = {}
+    for version, fn in (("current", rollout.fast.simulate_fast), ("other", other.simulate_fast)):
+        rollout.simulate_fast = fn  # what run_prepared calls
+        for kind, f in make().items():
+            if args.only and kind != args.only:
+                continue
+            t0 = time.perf_counter()
+            programs[f"{version}/{kind}"] = jax.jit(f).lower(*arguments).compile()
+            print(f"{version} {kind}: trace + compile {time.perf_counter() - t0:.1f} s", flush=True)
+    rollout.simulate_fast = rollout.fast.simulate_fast
+    for kind in ("forward", "gradient"):
+        if f"current/{kind}" in programs:
+            a, b = (jax.tree.leaves(programs[f"{v}/{kind}"](*arguments)) for v in ("current", "other"))
+            diff = max(float(np.max(np.abs(x - y) / np.maximum(np.abs(y), 1e-300))) for x, y in zip(a, b))
+            print(f"{kind}: largest relative difference {diff:.2e}")
+    times = common.time_interleaved(programs, *arguments, repeats=args.repeats, budget_s=120)
+    for name, t in times.items():
+        print(f"{name}: min {t['min_s'] * 1e3:.2f} ms, median {t['median_s'] * 1e3:.2f} ms")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
