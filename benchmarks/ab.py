@@ -13,7 +13,8 @@ designed from (poles, log gammas, log delta), one device) and its gradient; `tun
 step of `jaxhydro tune` (`tuning.value_and_grad` and `tuning.forward` of the default
 objective, the batch sharded over every device). Prints each program's trace + compile
 time, the largest relative difference between the versions' results, and the minimum and
-median of the timed runs.
+median of the timed runs. `--other-setup` runs Python statements before the other version
+is traced, for changes outside `fast.py` (say, a monkeypatched kernel function).
 """
 
 from __future__ import annotations
@@ -40,6 +41,10 @@ def main(argv=None):
     p.add_argument("--batch", type=int, default=64, help="samples (default: %(default)s)")
     p.add_argument("--horizon", type=float, default=1.0, help="rollout horizon in s (default: %(default)s)")
     p.add_argument("--only", choices=("forward", "gradient"), help="compile and time only this program")
+    p.add_argument("--other-setup", metavar="PYTHON",
+                   help="Python statements run before the other version is traced (JAX's caches cleared "
+                        "after), e.g. with OTHER_FAST_PY = jaxhydro/rollout/fast.py to compare materialize's forms: "
+                        "'from jaxhydro.kernels import scalar; scalar._sum_form = scalar._product_form'")
     p.add_argument("--repeats", type=int, default=10, help="timed runs of each program (default: %(default)s)")
     args = p.parse_args(argv)
     if args.batch < 1 or args.horizon <= 0 or args.repeats < 1:
@@ -72,6 +77,9 @@ def main(argv=None):
     programs = {}
     for version, fn in (("current", rollout.fast.simulate_fast), ("other", other.simulate_fast)):
         rollout.simulate_fast = fn  # what run_prepared calls
+        if version == "other" and args.other_setup:
+            exec(args.other_setup, {})
+            jax.clear_caches()  # JAX keeps the traces (and batched jaxprs) of the first version
         for kind, f in make().items():
             if args.only and kind != args.only:
                 continue
