@@ -60,6 +60,7 @@ def main(argv=None):
     from . import common, suite
 
     other = _load(args.other)
+    # make() builds fresh functions for each version: jit caches its traces by function
     if args.case == "gains":
         arguments = (suite.THETA0, suite.payloads(args.batch))
         make = lambda: {"forward": suite.gains_cost(args.horizon, False)} | {"gradient": jax.grad(suite.gains_cost(args.horizon, False))}
