@@ -63,7 +63,10 @@ def main(argv=None):
     # make() builds fresh functions for each version: jit caches its traces by function
     if args.case == "gains":
         arguments = (suite.THETA0, suite.payloads(args.batch))
-        make = lambda: {"forward": suite.gains_cost(args.horizon, False)} | {"gradient": jax.grad(suite.gains_cost(args.horizon, False))}
+
+        def make():
+            cost = suite.gains_cost(args.horizon, False)
+            return {"forward": cost, "gradient": jax.grad(cost)}
     else:
         import jaxhydro as jh
         from jaxhydro.reproduce import PAPER_MOTION
