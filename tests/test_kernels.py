@@ -204,6 +204,38 @@ def test_materialize_forms_are_the_identity_and_differentiate_alike(monkeypatch)
         assert float(jax.grad(f)(*scalars)) == w[0]
 
 
+def test_materialize_in_gradient_stacks_only_where_differentiated(monkeypatch):
+    """kernels.scalar.materialize_in_gradient: the identity, with its derivatives; a (k, B)
+    stack (batch last) in the program only where the values are differentiated (grad,
+    jvp), none in the plain forward program; Python numbers pass through as they are."""
+    from jaxhydro import _xla
+    from jaxhydro.kernels import scalar
+
+    monkeypatch.setenv("XLA_FLAGS", " ".join(_xla.SMALL_LOOP_FLAGS))  # the sum form: no dot to count
+    w, batch = (1.0, 2.0, 3.0), 16
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(3, batch)))
+
+    def f(a, b, c):
+        out = scalar.materialize_in_gradient((a, 0.0, b, c))
+        assert out[1] == 0.0 and isinstance(out[1], float)  # a folded constant stays one
+        return sum(v * wi for v, wi in zip(out[:1] + out[2:], w))
+
+    stacked = lambda fn, *args: f"[3,{batch}]" in str(jax.make_jaxpr(fn)(*args))
+    forward = jax.vmap(f)
+    np.testing.assert_allclose(forward(*x), np.asarray(w) @ np.asarray(x), rtol=1e-15)
+    assert not stacked(forward, *x)
+    grad = jax.vmap(jax.grad(f, argnums=(0, 1, 2)))
+    np.testing.assert_array_equal(np.stack(grad(*x)), np.broadcast_to(np.array(w)[:, None], (3, batch)))
+    mean_grad = jax.grad(lambda x: jnp.mean(forward(*x)))
+    np.testing.assert_allclose(mean_grad(x), np.broadcast_to(np.array(w)[:, None], (3, batch)) / batch, rtol=1e-15)
+    assert stacked(mean_grad, x) and f"[{batch},3]" not in str(jax.make_jaxpr(mean_grad)(x))
+    jvp = lambda x: jax.jvp(forward, tuple(x), tuple(jnp.ones_like(x)))
+    primal, tangent = jvp(x)
+    np.testing.assert_allclose(primal, forward(*x), rtol=1e-15)
+    np.testing.assert_array_equal(tangent, np.full(batch, sum(w)))
+    assert stacked(jvp, x)
+
+
 def test_generated_closed_form_for_a_new_arm(tmp_path, rng, monkeypatch):
     """generate() for a user's arm writes a module that equals the recursion and is found by load()."""
     monkeypatch.setenv("JAXHYDRO_CACHE", str(tmp_path))

@@ -180,9 +180,11 @@ _barrier = custom_vmap(_barrier_form)
 
 @_barrier.def_vmap
 def _barrier_vmap(axis_size, in_batched, values):
-    """Under vmap: each value a (B,) array, stacked here as (k, B), the batch last."""
-    values = tuple(v if b else jnp.broadcast_to(v, (axis_size,)) for v, b in zip(values, in_batched[0]))
-    return _barrier_form(values), (True,) * len(values)
+    """Under vmap: the batched values, (B,) arrays, stacked here as (k, B), the batch
+    last; the others (the same for every sample) are left as they are."""
+    flags = tuple(in_batched[0])
+    batched = iter(_barrier_form(tuple(v for v, b in zip(values, flags) if b)) if any(flags) else ())
+    return tuple(next(batched) if b else v for v, b in zip(values, flags)), flags
 
 
 @jax.custom_jvp
@@ -213,6 +215,34 @@ def materialize(values):
     identity (`custom_jvp`: forward and reverse mode).
     """
     return _identity(tuple(values))
+
+
+def materialize_in_gradient(values):
+    """`materialize` where the values are differentiated (by `jax.grad`, `jax.jvp`...),
+    the values as they are elsewhere; Python numbers (folded constants) pass through.
+
+    A value computed once in the forward pass serves its consumers; in reverse mode it
+    also feeds the backward pass's partials, and XLA's fusion copies its chain into
+    each of those kernels too (the gradient of a 1 s rollout: twice the forward's
+    multiplies, four times in the RK4 stages' backward loop). There a value read from
+    memory costs less than its chain recomputed. In the forward pass the same barrier
+    costs more than it saves at large batches, so it is left out there."""
+    values = tuple(values)
+    traced = [i for i, v in enumerate(values) if not isinstance(v, numbers.Number)]
+    out = list(values)
+    for i, v in zip(traced, _identity_in_gradient(tuple(values[i] for i in traced))):
+        out[i] = v
+    return tuple(out)
+
+
+@jax.custom_jvp
+def _identity_in_gradient(values):
+    return values
+
+
+@_identity_in_gradient.defjvp
+def _identity_in_gradient_jvp(primals, tangents):
+    return _identity(primals[0]), tangents[0]
 
 
 # sin and cos together: fdlibm's kernels on [-pi/4, pi/4] after a three-part Cody-Waite

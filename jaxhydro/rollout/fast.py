@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from ..kernels.plant import PlantKernel
-from ..kernels.scalar import materialize
+from ..kernels.scalar import materialize, materialize_in_gradient
 from ..plant import saturate
 from ..utils import batched_like, where
 from .results import Acc, SimResult, Status, bookkeep, sample_check
@@ -56,7 +56,8 @@ def rk4_period(kern: PlantKernel, x, u, h, first_terms):
 
     def stage(i, carry):
         k, total = carry
-        k = kern.rhs(tuple(a + nodes[i] * h * b for a, b in zip(x, k)), u)
+        y = materialize_in_gradient(tuple(a + nodes[i] * h * b for a, b in zip(x, k)))  # read by all of rhs
+        k = kern.rhs(y, u)
         return k, tuple(t + weights[i] * b for t, b in zip(total, k))
 
     stage = jax.checkpoint(stage, policy=jax.checkpoint_policies.nothing_saveable)
