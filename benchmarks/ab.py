@@ -41,6 +41,8 @@ def main(argv=None):
     p.add_argument("--batch", type=int, default=64, help="samples (default: %(default)s)")
     p.add_argument("--horizon", type=float, default=1.0, help="rollout horizon in s (default: %(default)s)")
     p.add_argument("--only", choices=("forward", "gradient"), help="compile and time only this program")
+    p.add_argument("--checkpoint", action="store_true",
+                   help="the rollout in sqrt(n) rematerialised segments (`checkpoint=True`) instead of per step")
     p.add_argument("--other-setup", metavar="PYTHON",
                    help="Python statements run before the other version is traced (JAX's caches cleared "
                         "after), e.g. with OTHER_FAST_PY = jaxhydro/rollout/fast.py to compare materialize's forms: "
@@ -65,7 +67,7 @@ def main(argv=None):
         arguments = (suite.THETA0, suite.payloads(args.batch))
 
         def make():
-            cost = suite.gains_cost(args.horizon, False)
+            cost = suite.gains_cost(args.horizon, args.checkpoint)
             return {"forward": cost, "gradient": jax.grad(cost)}
     else:
         import jaxhydro as jh
@@ -75,7 +77,7 @@ def main(argv=None):
         ref, plant, unc = jh.CycloidalReference(**PAPER_MOTION), jh.default_plant(), Uncertainty.paper_default()
         g0 = tuning.initial_gains("pismc", plant, ref)
         arguments = (g0, tuning.evaluation_draws(unc, plant, 0, args.batch))
-        objective = tuning.make_objective(plant, g0, ref, unc, t_final=args.horizon, checkpoint=False)
+        objective = tuning.make_objective(plant, g0, ref, unc, t_final=args.horizon, checkpoint=args.checkpoint)
         make = lambda: {"forward": lambda g, d: tuning.forward.__wrapped__(objective, g, d),
                         "gradient": lambda g, d: tuning.value_and_grad.__wrapped__(objective, g, d)}  # fmt: skip
     programs = {}

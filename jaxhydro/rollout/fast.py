@@ -80,14 +80,18 @@ def _run(step, carry, k_start, count: int, checkpoint: bool):
     step 0.78 s, against 1.07 s with the segments below, Intel VM, before the RK4 stages
     were rematerialised in both schemes, `rk4_period`). With `checkpoint`: about
     sqrt(count) rematerialised segments of about sqrt(count) steps, so reverse mode
-    stores O(sqrt(count)) states (besides one per saved block, like the records). The
+    stores O(sqrt(count)) states (besides one per saved block, like the records); inside
+    a segment, recomputed in the backward pass, each step is rematerialised as above, so
+    the segment stores its steps' carries, not their intermediates (AMD VM, seventeenth
+    session, one process, alternating: the 3 s gradient benchmark compiles in 21 s
+    instead of 27 s, runs as fast, 280 vs 277 ms). The
     segments tile the count exactly where a divisor allows (1000 = 40 x 25, 3000 =
     60 x 50); otherwise the last segment runs past the end with its extra steps masked
     out. Either way the step is traced once: a separate remainder loop would trace it
     twice and double the compile time."""
     run = lambda c, ks: jax.lax.scan(step, c, ks)[0]
+    remat = jax.checkpoint(step, policy=jax.checkpoint_policies.nothing_saveable)
     if not checkpoint:
-        remat = jax.checkpoint(step, policy=jax.checkpoint_policies.nothing_saveable)
         return jax.lax.scan(remat, carry, k_start + jnp.arange(count))[0]
     if count < 4:  # short blocks (save_every < 4): each block one rematerialised unit
         return jax.checkpoint(run)(carry, k_start + jnp.arange(count))
@@ -99,7 +103,7 @@ def _run(step, carry, k_start, count: int, checkpoint: bool):
     ks = k_start + jnp.arange(number * length)
 
     def body(c, k):
-        new = step(c, k)[0]
+        new = remat(c, k)[0]
         return (_map(lambda a, b: where(k < k_start + count, a, b), new, c) if masked else new), None
 
     @jax.checkpoint
