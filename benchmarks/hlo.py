@@ -64,3 +64,12 @@ def per_period(hlo_text: str, n_steps: int) -> dict:
                 loops[m.group(1)] = sum(body.values())
                 total.update(body)
     return dict(total=sum(total.values()), by_op=dict(total.most_common()), loops=loops)
+
+
+def arithmetic(hlo_text: str) -> collections.Counter:
+    """Multiplies, adds and subtracts written in an HLO module's text, fused computations
+    included, loops counted once. Against the lowered (unoptimised) module's count it
+    shows how much XLA's fusion duplicated: on a CPU it fuses a cheap producer into each
+    of its consumers, recomputing the producer's chain in every one of them."""
+    ops = re.findall(r" = \S+ (multiply|add|subtract)\(", hlo_text)
+    return collections.Counter(ops)

@@ -358,12 +358,15 @@ def thunks(batch, horizon, repeats, budget_s, log):
     res = dict(machine=common.machine(), batch=batch, horizon_s=horizon, programs={})
     compiled = {}
     for name, fn in (("forward", cost), ("gradient", jax.grad(cost))):
-        compiled[name] = jax.jit(fn).lower(theta0, xs).compile()
+        lowered = jax.jit(fn).lower(theta0, xs)
+        compiled[name] = lowered.compile()
         ca = compiled[name].cost_analysis()
         ca = ca[0] if isinstance(ca, list) else ca
+        before, after = hlo.arithmetic(lowered.as_text(dialect="hlo")), hlo.arithmetic(compiled[name].as_text())
         res["programs"][name] = dict(
             thunks_per_period=hlo.per_period(compiled[name].as_text(), n_steps),
             cost_analysis={k: float(ca.get(k, 0.0)) for k in ("flops", "transcendentals", "bytes accessed")},
+            arithmetic_ops=dict(lowered=sum(before.values()), optimised=sum(after.values())),
         )  # fmt: skip
     t = common.time_interleaved(compiled, theta0, xs, repeats=repeats, budget_s=budget_s)
     fwd, grad = res["programs"]["forward"], res["programs"]["gradient"]
@@ -378,6 +381,10 @@ def thunks(batch, horizon, repeats, budget_s, log):
     log(f"  thunks per period: forward {fwd['thunks_per_period']['total']}, gradient "
         f"{grad['thunks_per_period']['total']} ({res['ratios']['thunks']:.2f}x); time {res['ratios']['time_of_minima']:.2f}x; "
         f"flops {res['ratios']['flops']:.2f}x")  # fmt: skip
+    for name in compiled:  # what XLA's fusion copied (`hlo.arithmetic`)
+        ops = res["programs"][name]["arithmetic_ops"]
+        log(f"  {name}: {ops['optimised']} multiplies/adds/subtracts in the optimised program, "
+            f"{ops['lowered']} lowered ({ops['optimised'] / ops['lowered']:.2f}x)")
     return res
 
 

@@ -30,3 +30,19 @@ def test_thunk_census_counts_one_period_whatever_the_horizon():
     assert short["total"] == long["total"] and short["by_op"] == long["by_op"]
     assert sum(short["by_op"].values()) == short["total"] == next(iter(short["loops"].values()))
     assert hlo.per_period(_program(50), 120)["total"] == 0
+
+
+def test_arithmetic_census_counts_what_the_program_writes():
+    """`hlo.arithmetic` counts the multiplies, adds and subtracts of a module's text, its
+    reducers' included: exactly those of the lowered program; XLA's optimised program
+    keeps each of them at least once (its fusion may copy a shared chain, never drop it)."""
+
+    def f(x):
+        y = x * x + 1.0
+        return jnp.sum(y), y * 3.0 - x
+
+    lowered = jax.jit(f).lower(jnp.linspace(0.0, 1.0, 64))
+    before = hlo.arithmetic(lowered.as_text(dialect="hlo"))
+    assert before == {"multiply": 2, "add": 2, "subtract": 1}  # x x, y 3; + 1, the sum's reducer; - x
+    after = hlo.arithmetic(lowered.compile().as_text())
+    assert all(after[op] >= n for op, n in before.items())
