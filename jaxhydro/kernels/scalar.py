@@ -225,8 +225,10 @@ def materialize_in_gradient(values):
     also feeds the backward pass's partials, and XLA's fusion copies its chain into
     each of those kernels too (the gradient of a 1 s rollout: twice the forward's
     multiplies, four times in the RK4 stages' backward loop). There a value read from
-    memory costs less than its chain recomputed. In the forward pass the same barrier
-    costs more than it saves at large batches, so it is left out there."""
+    memory costs less than its chain recomputed, and the same holds for the cotangents
+    arriving at it (`_linear_copy`). In the forward pass the barrier costs more than it
+    saves at large batches (the 3 s rollout at batch 1,024 6 % slower), so it is left
+    out there."""
     values = tuple(values)
     traced = [i for i, v in enumerate(values) if not isinstance(v, numbers.Number)]
     out = list(values)
@@ -242,7 +244,15 @@ def _identity_in_gradient(values):
 
 @_identity_in_gradient.defjvp
 def _identity_in_gradient_jvp(primals, tangents):
-    return _identity(primals[0]), tangents[0]
+    return _identity(primals[0]), tuple(_linear_copy(t) for t in tangents[0])
+
+
+def _linear_copy(t):
+    """t as t 1 + t 0, a sum over a broadcast: a reduction, which XLA does not fuse into
+    its consumers, and so is its transpose, so in reverse mode the cotangent arriving
+    here is computed once too (the 3 s gradient benchmark 9 % faster, a tuning step 4 %)."""
+    weights = jnp.asarray([1.0, 0.0], jnp.result_type(t))
+    return jnp.sum(jnp.broadcast_to(t, (2, *jnp.shape(t))) * weights.reshape((2,) + (1,) * jnp.ndim(t)), axis=0)
 
 
 # sin and cos together: fdlibm's kernels on [-pi/4, pi/4] after a three-part Cody-Waite
