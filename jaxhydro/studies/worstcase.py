@@ -42,9 +42,10 @@ def gradient_rollout(plant, controller, reference, uncertainty, t_final=3.0, dt=
     """A `SampleRollout` for gradients, nothing saved along the way. Reverse mode keeps
     each step's carry (~140 B per sample and step: 27 MB for 64 samples over 3 s) and
     recomputes the step; with `checkpoint` it runs in sqrt(n) rematerialised segments
-    instead (`simulate(checkpoint=True)`), memory sublinear in the horizon, at about the
-    same time since their RK4 stages are rematerialised too (`python -m benchmarks
-    tuning_step`: 0.72 s against 0.74 s). None: segments from SEGMENTS_FROM_STEPS periods on."""
+    instead (`simulate(checkpoint=True)`), memory sublinear in the horizon, at the cost
+    of one more forward pass per segment (`python -m benchmarks tuning_step`, batch 64 on
+    2 devices, 3 s: 0.168 s against 0.148 s per step). None: segments from
+    SEGMENTS_FROM_STEPS periods on."""
     n_steps = int(round(t_final / dt))
     if checkpoint is None:
         checkpoint = n_steps >= SEGMENTS_FROM_STEPS
