@@ -48,6 +48,9 @@ def main(argv=None):
                         "after), e.g. with OTHER_FAST_PY = jaxhydro/rollout/fast.py to compare materialize's forms: "
                         "'from jaxhydro.kernels import scalar; scalar._sum_form = scalar._product_form'")
     p.add_argument("--repeats", type=int, default=10, help="timed runs of each program (default: %(default)s)")
+    p.add_argument("--census", action="store_true",
+                   help="also print each program's thunks per control period and its multiplies/adds/subtracts, "
+                        "lowered and optimised (`benchmarks.hlo`)")
     args = p.parse_args(argv)
     if args.batch < 1 or args.horizon <= 0 or args.repeats < 1:
         p.error("--batch and --repeats must be >= 1 and --horizon > 0")
@@ -59,7 +62,7 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", True)
     import jaxhydro.rollout as rollout
 
-    from . import common, suite
+    from . import common, hlo, suite
 
     other = _load(args.other)
     # make() builds fresh functions for each version: jit caches its traces by function
@@ -90,8 +93,15 @@ def main(argv=None):
             if args.only and kind != args.only:
                 continue
             t0 = time.perf_counter()
-            programs[f"{version}/{kind}"] = jax.jit(f).lower(*arguments).compile()
+            lowered = jax.jit(f).lower(*arguments)
+            programs[f"{version}/{kind}"] = lowered.compile()
             print(f"{version} {kind}: trace + compile {time.perf_counter() - t0:.1f} s", flush=True)
+            if args.census:
+                text = programs[f"{version}/{kind}"].as_text()
+                periods = hlo.per_period(text, int(round(args.horizon / suite.DT)))
+                ops = (sum(hlo.arithmetic(t).values()) for t in (lowered.as_text(dialect="hlo"), text))
+                print(f"  thunks per period {periods['total']} {periods['loops']}; arithmetic lowered "
+                      f"{next(ops)}, optimised {next(ops)}")
     rollout.simulate_fast = rollout.fast.simulate_fast
     for kind in ("forward", "gradient"):
         if f"current/{kind}" in programs:
