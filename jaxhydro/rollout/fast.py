@@ -32,37 +32,46 @@ from .results import Acc, SimResult, Status, bookkeep, sample_check
 _map = jax.tree_util.tree_map
 
 
-_RK4_NODES = (0.5, 0.5, 1.0)  # stages 2-4 start at x + node * h * k_previous
+_RK4_NODES = (0.0, 0.5, 0.5, 1.0)  # stage i starts at x + node_i * h * k_(i-1)
 _RK4_WEIGHTS = (1 / 6, 1 / 3, 1 / 3, 1 / 6)
 
 
-def rk4_period(kern: PlantKernel, x, u, h, first_terms):
-    """One classic RK4 step of length h under the held input u; the first stage
-    reuses `first_terms` (= kern.terms(x), computed for the sample anyway).
+def rk4_period(kern: PlantKernel, x, u, h):
+    """One classic RK4 step of length h under the held input u: (x after h, P_L at x).
 
-    Stages 2-4 run as a loop of three: XLA compiles the right-hand side once
-    (its fusion would otherwise duplicate work across unrolled stages, and the
-    compile time triples), at no cost in speed. Reverse mode stores each stage's
-    carry, not its ~125 intermediates, and recomputes the stage (`jax.checkpoint`,
-    nothing saveable; a no-op without differentiation): the gradient programs
-    compile 20-30 % faster and run as fast (AMD VM, sixteenth session, the two
-    programs in one process, timed in alternation: the 1 s gradient benchmark at
-    batch 64 compiles in 15.9 s instead of 20.4 s, at 3 s in 17.8 s instead of
-    25.5 s, at batch 1 15.4 instead of 17.5 s; run time 97 vs 100 ms, 298 vs 356 ms,
-    10.3 vs 10.4 ms, minima), and with the sqrt(n) segments they also store 2.5x less."""
-    k1 = kern.xdot(x, u, first_terms)
+    The four stages run as one loop: XLA compiles the right-hand side, the arm's closed
+    form with it, once (its fusion would otherwise duplicate work across unrolled
+    stages, and the compile time triples), and the sample's load pressure, for its
+    checks and statistics, is the first stage's, not a second copy of the arm's terms
+    beside the loop. That copy, with the first stage peeled off the loop, cost compile
+    time: the 1 s gradient benchmark (batch 64) traced in 11.1-11.8 s and compiled in
+    31.6-33.8 s, now 8.6-9.5 and 24.2 s (slow AMD VM, eighteenth session, separate
+    processes), at a price in run time: the torque, read by P_L, its selection here and
+    the stage's rows, is materialised (else its chain is copied into each: a quarter
+    more arithmetic per stage), in every stage, and the loop runs four times, not three:
+    the forward pass ran 6 % slower at batch 64, 8 % (medians) at batch 1,024, the
+    gradient 4-7 % (`python -m benchmarks.ab`).
+    Reverse mode stores each stage's carry, not its ~125 intermediates, and recomputes
+    the stage (`jax.checkpoint`, nothing saveable; a no-op without differentiation): the
+    gradient programs compile 20-30 % faster and run as fast (sixteenth session), and
+    with the sqrt(n) segments they also store 2.5x less."""
     dtype = jnp.result_type(h, x[0])
-    nodes, weights = jnp.asarray(_RK4_NODES, dtype), jnp.asarray(_RK4_WEIGHTS[1:], dtype)
+    nodes, weights = jnp.asarray(_RK4_NODES, dtype), jnp.asarray(_RK4_WEIGHTS, dtype)
 
     def stage(i, carry):
-        k, total = carry
+        k, total, p_l = carry
         y = materialize_in_gradient(tuple(a + nodes[i] * h * b for a, b in zip(x, k)))  # read by all of rhs
-        k = kern.rhs(y, u)
-        return k, tuple(t + weights[i] * b for t, b in zip(total, k))
+        torque, hh, m, _ = kern.terms(y)
+        torque = materialize(torque)
+        p_new = kern.load_pressure(*kern.split(y), torque)
+        k = kern.xdot(y, u, (torque, hh, m, p_new))
+        p_l = tuple(where(i == 0, new, old) for new, old in zip(p_new, p_l))
+        return k, tuple(t + weights[i] * b for t, b in zip(total, k)), p_l
 
     stage = jax.checkpoint(stage, policy=jax.checkpoint_policies.nothing_saveable)
-    _, total = jax.lax.fori_loop(0, 3, stage, (k1, tuple(_RK4_WEIGHTS[0] * b for b in k1)))
-    return tuple(a + h * t for a, t in zip(x, total))
+    zeros = tuple(jnp.zeros_like(a) for a in x)
+    _, total, p_l = jax.lax.fori_loop(0, 4, stage, (zeros, zeros, zeros[: kern.n_joints]))
+    return tuple(a + h * t for a, t in zip(x, total)), p_l
 
 
 def _segment_length(count: int) -> int:
@@ -128,20 +137,17 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
     p_supply = tuple(c.ps for c in kern.joints)
     u_max = kern.u_max
 
-    def observe(k, x, cstate, status, t_stop, acc, valid=True):
-        """Sample k: control, checks, statistics; also the arm terms at x for RK4. Past
-        the horizon (not `valid`) it is taken at k = n_steps and nothing is counted."""
+    def observe(k, x, cstate, status, t_stop, acc, valid=True, advance=False):
+        """Sample k: control, checks, statistics; with `advance` also the period after
+        it (`period`), whose first RK4 stage gives the sample's P_L; without, P_L from the
+        arm's terms at x. Past the horizon (not `valid`) the sample is taken at
+        k = n_steps and nothing is counted."""
         k = k if valid is True else jnp.minimum(k, cfg.n_steps)
         t = k * dt
-        # P_L computed once (`materialize`): it feeds the checks, the statistics, the record
-        # and the first RK4 stage, and XLA fused its chain (the arm's torque) into each of
-        # them (the Monte Carlo chunk: 20 % less time per period; batch 1: 5-8 %)
-        *arm_terms, p_l = kern.terms(x)
-        p_l = materialize(p_l)
-        terms = (*arm_terms, p_l)
         u_cmd, info, cstate_new = controller.step_desired(cstate, t, jnp.stack(x), xd_tab[k], jd_tab[k])
         u_cmd = tuple(u_cmd[i] for i in range(n))
         u = tuple(saturate(v, u_max) for v in u_cmd)
+        x_next, p_l = period(x, u) if advance else (None, kern.terms(x)[3])
         q = tuple(g * a for g, a in zip(ng, x[0::3]))
         q_ref = tuple(qref_tab[k, i] for i in range(n))
         err = tuple(a - b for a, b in zip(q, q_ref))
@@ -151,22 +157,21 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
         alive, status, t_stop, acc = bookkeep(code, t, status, t_stop, acc, jnp.stack(err), jnp.stack(u_cmd),
                                               jnp.stack(p_l), u_max, valid)  # fmt: skip
         record = (t, x, q, q_ref, u, info.sigma, p_l)
-        return record, alive, terms, u, cstate_new, status, t_stop, acc
+        return record, alive, x_next, cstate_new, status, t_stop, acc
 
-    def period(x, u, terms):
-        rk4 = lambda y, y_terms: rk4_period(kern, y, u, h, y_terms)
-        x = rk4(x, terms)
+    def period(x, u):
+        """x after one control period under the held input u, and P_L at x."""
+        x, p_l = rk4_period(kern, x, u, h)
         if cfg.substeps > 1:
-            x = jax.lax.fori_loop(1, cfg.substeps, lambda _, y: rk4(y, kern.terms(y)), x)
-        return x
+            x = jax.lax.fori_loop(1, cfg.substeps, lambda _, y: rk4_period(kern, y, u, h)[0], x)
+        return x, p_l
 
     def step(carry, k):
         """Sample k and the period after it; the sample's record is kept when k
         starts a block of save_every periods."""
         x, cstate, status, t_stop, acc, saved = carry
         valid = k <= cfg.n_steps if final_in_loop else True
-        record, alive, terms, u, cstate_new, status, t_stop, acc = observe(k, x, cstate, status, t_stop, acc, valid)
-        x_next = period(x, u, terms)
+        record, alive, x_next, cstate_new, status, t_stop, acc = observe(k, x, cstate, status, t_stop, acc, valid, True)
         keep = lambda new, old: where(alive, new, old)  # freeze a failed run
         starts = jax.lax.rem(k, cfg.save_every) == 0
         saved = _map(lambda r, old: where(starts, r, old), record, saved)
@@ -192,7 +197,7 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
     carry, records = jax.lax.scan(block, carry, jnp.arange(n_blocks) * cfg.save_every)
     x, cstate, status, t_stop, acc, _ = carry
     if not final_in_loop:
-        final, _, _, _, _, status, t_stop, acc = observe(cfg.n_steps, x, cstate, status, t_stop, acc)
+        final, _, _, _, status, t_stop, acc = observe(cfg.n_steps, x, cstate, status, t_stop, acc)
         records = _map(lambda a, b: jnp.concatenate([a, jnp.asarray(b)[None]]), records, final)
     t, xs, q, q_ref, u, sigma, p_l = (jnp.stack(a, -1) if isinstance(a, tuple) else a for a in records)
     return SimResult(
