@@ -287,6 +287,32 @@ def test_fast_rollout_equals_reference_rollout(plant10):
     assert float(a.t_stop) == float(b.t_stop)
 
 
+def test_the_fast_loops_differentiated_form_equals_its_run_form():
+    """`simulate_fast` runs the first RK4 stage peeled off the stage loop and, where it is
+    differentiated (its custom_jvp rule), all four stages in one loop taking the sample's
+    P_L from the first: the two forms agree to rounding, with substeps and on a run that
+    fails (the same status at the same sample)."""
+    from jaxhydro.rollout import _prepare, fast
+
+    pismc = jh.PISMC.design(jh.default_plant(), REF)
+    plants = [jh.default_plant(payload=10.0), jh.default_plant(payload=10.0, Ps=3e6)]
+    cfg, spec, x0, max_error = _prepare(plants[0], pismc, REF, 0.5, 1e-3, substeps=2, save_every=5)
+    batch = jax.tree.map(lambda *a: jnp.stack(a), *plants)
+
+    def run(one_loop):
+        loop = lambda p: fast._rollout(p, pismc, REF, x0, max_error, cfg=cfg, spec=spec, one_loop=one_loop)
+        return jax.jit(jax.vmap(loop))(batch)
+
+    a, b = run(False), run(True)
+    assert [int(s) for s in a.status] == [int(s) for s in b.status] == [jh.Status.FINISHED, jh.Status.OVERPRESSURE]
+    np.testing.assert_array_equal(a.t_stop, b.t_stop)
+    for field in ("x", "u", "sigma", "load_pressure"):
+        x, y = getattr(a, field), getattr(b, field)
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-12 * float(jnp.abs(y).max()), err_msg=field)
+    for x, y in zip(jax.tree.leaves(a.summary), jax.tree.leaves(b.summary)):
+        np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-300)
+
+
 def test_fast_rollout_on_a_user_arm_equals_reference():
     """Any arm the package accepts: the user-defined planar arm (horizontal: gravity
     along its joint axes), IJC moving it."""

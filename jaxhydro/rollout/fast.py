@@ -9,7 +9,9 @@ hold, RK4 over the period), written for XLA on a CPU:
   actuator coefficients (`kernels.plant.PlantKernel`), and the reference,
   tabulated for the whole horizon before the scan;
 * the arm's dynamics are evaluated once per RK4 stage; the load pressure of a
-  sample is that of the first stage;
+  sample is that of the first stage (which reuses the arm's terms of the sample's
+  checks, or, where the rollout is differentiated, runs in the stage loop with the
+  other three: `simulate_fast`);
 * RK4 is written out (no solver loop), so forward-mode autodiff works through
   a rollout, and `checkpoint=True` splits each run of steps into about sqrt(n)
   rematerialised segments: reverse-mode memory grows like sqrt(horizon).
@@ -36,41 +38,46 @@ _RK4_NODES = (0.0, 0.5, 0.5, 1.0)  # stage i starts at x + node_i * h * k_(i-1)
 _RK4_WEIGHTS = (1 / 6, 1 / 3, 1 / 3, 1 / 6)
 
 
-def rk4_period(kern: PlantKernel, x, u, h):
+def rk4_period(kern: PlantKernel, x, u, h, first_terms=None):
     """One classic RK4 step of length h under the held input u: (x after h, P_L at x).
 
-    The four stages run as one loop: XLA compiles the right-hand side, the arm's closed
-    form with it, once (its fusion would otherwise duplicate work across unrolled
-    stages, and the compile time triples), and the sample's load pressure, for its
-    checks and statistics, is the first stage's, not a second copy of the arm's terms
-    beside the loop. That copy, with the first stage peeled off the loop, cost compile
-    time: the 1 s gradient benchmark (batch 64) traced in 11.1-11.8 s and compiled in
-    31.6-33.8 s, now 8.6-9.5 and 24.2 s (slow AMD VM, eighteenth session, separate
-    processes), at a price in run time: the torque, read by P_L, its selection here and
-    the stage's rows, is materialised (else its chain is copied into each: a quarter
-    more arithmetic per stage), in every stage, and the loop runs four times, not three:
-    the forward pass ran 6 % slower at batch 64, 8 % (medians) at batch 1,024, the
-    gradient 4-7 % (`python -m benchmarks.ab`).
+    Given `first_terms` (= kern.terms(x), computed for the sample's checks anyway) the
+    first stage reuses them and stages 2-4 run as a loop of three; without, all four
+    stages run as one loop and P_L is the first stage's. Either way XLA compiles the
+    right-hand side once per loop (its fusion would otherwise duplicate work across
+    unrolled stages, and the compile time triples). The one loop holds the only copy of
+    the arm's closed form in a step, so programs compile a quarter faster, but they run
+    slower: the torque, read by P_L, its selection and the stage's rows, is materialised
+    in every stage (else its chain is copied into each: a quarter more arithmetic per
+    stage), and the loop runs four times (slow AMD VM, eighteenth session, one process,
+    alternating, medians: the forward pass 6 % slower at batch 64, 8 % at 1,024, 9 % at
+    4,096 over 3 s); so `simulate_fast` runs it only where it is differentiated.
     Reverse mode stores each stage's carry, not its ~125 intermediates, and recomputes
     the stage (`jax.checkpoint`, nothing saveable; a no-op without differentiation): the
     gradient programs compile 20-30 % faster and run as fast (sixteenth session), and
     with the sqrt(n) segments they also store 2.5x less."""
+    peeled = first_terms is not None
     dtype = jnp.result_type(h, x[0])
-    nodes, weights = jnp.asarray(_RK4_NODES, dtype), jnp.asarray(_RK4_WEIGHTS, dtype)
+    nodes, weights = (jnp.asarray(c[peeled:], dtype) for c in (_RK4_NODES, _RK4_WEIGHTS))
 
     def stage(i, carry):
         k, total, p_l = carry
         y = materialize_in_gradient(tuple(a + nodes[i] * h * b for a, b in zip(x, k)))  # read by all of rhs
         torque, hh, m, _ = kern.terms(y)
-        torque = materialize(torque)
+        torque = torque if peeled else materialize(torque)
         p_new = kern.load_pressure(*kern.split(y), torque)
         k = kern.xdot(y, u, (torque, hh, m, p_new))
-        p_l = tuple(where(i == 0, new, old) for new, old in zip(p_new, p_l))
+        p_l = p_l if peeled else tuple(where(i == 0, new, old) for new, old in zip(p_new, p_l))
         return k, tuple(t + weights[i] * b for t, b in zip(total, k)), p_l
 
     stage = jax.checkpoint(stage, policy=jax.checkpoint_policies.nothing_saveable)
-    zeros = tuple(jnp.zeros_like(a) for a in x)
-    _, total, p_l = jax.lax.fori_loop(0, 4, stage, (zeros, zeros, zeros[: kern.n_joints]))
+    if peeled:
+        k1 = kern.xdot(x, u, first_terms)
+        start = (k1, tuple(_RK4_WEIGHTS[0] * b for b in k1), first_terms[3])
+    else:
+        zeros = tuple(jnp.zeros_like(a) for a in x)
+        start = (zeros, zeros, zeros[: kern.n_joints])
+    _, total, p_l = jax.lax.fori_loop(0, 4 - peeled, stage, start)
     return tuple(a + h * t for a, t in zip(x, total)), p_l
 
 
@@ -124,7 +131,32 @@ def _run(step, carry, k_start, count: int, checkpoint: bool):
 
 @eqx.filter_jit
 def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> SimResult:
-    """The sampled rollout of `jaxhydro.simulate` on the kernel (`spec`: the arm's `ArmSpec`)."""
+    """The sampled rollout of `jaxhydro.simulate` on the kernel (`spec`: the arm's `ArmSpec`).
+
+    Two forms of one loop (`rk4_period`): run, the first RK4 stage peeled off the stage
+    loop to reuse the arm's terms of the sample's checks (the faster machine code);
+    differentiated (`jax.grad`, `jax.jvp`...: a `custom_jvp` whose rule is the jvp of the
+    other form), all four stages in one loop, the arm's closed form once per step, less
+    for XLA to compile in each of the gradient's copies of the step. The two agree to
+    rounding (tested). The 1 s gradient benchmark (batch 64; slow AMD VM, eighteenth
+    session, separate processes): trace 11.6 s, XLA 23.9 s, against 11.1 and 37.1 s with
+    the peeled form (and 7.8 and 23.5 s with the one loop everywhere: JAX traces a
+    custom rule's jvp and partially evaluates it, where it linearizes a scan directly)."""
+    return _dispatch(plant, controller, reference, x0, max_error, cfg=cfg, spec=spec)
+
+
+@eqx.filter_custom_jvp
+def _dispatch(plant, controller, reference, x0, max_error, *, cfg, spec):
+    return _rollout(plant, controller, reference, x0, max_error, cfg=cfg, spec=spec, one_loop=False)
+
+
+@_dispatch.def_jvp
+def _dispatch_jvp(primals, tangents, *, cfg, spec):
+    return eqx.filter_jvp(lambda *a: _rollout(*a, cfg=cfg, spec=spec, one_loop=True), primals, tangents)
+
+
+def _rollout(plant, controller, reference, x0, max_error, *, cfg, spec, one_loop) -> SimResult:
+    """`simulate_fast` in one form: the RK4 stages in one loop (`one_loop`) or the first peeled."""
     dtype = x0.dtype
     kern = PlantKernel.build(plant, spec)
     n = kern.n_joints
@@ -138,16 +170,23 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
     u_max = kern.u_max
 
     def observe(k, x, cstate, status, t_stop, acc, valid=True, advance=False):
-        """Sample k: control, checks, statistics; with `advance` also the period after
-        it (`period`), whose first RK4 stage gives the sample's P_L; without, P_L from the
-        arm's terms at x. Past the horizon (not `valid`) the sample is taken at
-        k = n_steps and nothing is counted."""
+        """Sample k: control, checks, statistics; with `advance` also the period after it
+        (`period`). Past the horizon (not `valid`) the sample is taken at k = n_steps
+        and nothing is counted."""
         k = k if valid is True else jnp.minimum(k, cfg.n_steps)
         t = k * dt
         u_cmd, info, cstate_new = controller.step_desired(cstate, t, jnp.stack(x), xd_tab[k], jd_tab[k])
         u_cmd = tuple(u_cmd[i] for i in range(n))
         u = tuple(saturate(v, u_max) for v in u_cmd)
-        x_next, p_l = period(x, u) if advance else (None, kern.terms(x)[3])
+        if advance and one_loop:  # P_L from the period's first RK4 stage
+            x_next, p_l = period(x, u)
+        else:
+            # P_L computed once (`materialize`): it feeds the checks, the statistics, the record
+            # and the first RK4 stage, and XLA fused its chain (the arm's torque) into each of
+            # them (the Monte Carlo chunk: 20 % less time per period; batch 1: 5-8 %)
+            *arm_terms, p_l = kern.terms(x)
+            p_l = materialize(p_l)
+            x_next = period(x, u, (*arm_terms, p_l))[0] if advance else None
         q = tuple(g * a for g, a in zip(ng, x[0::3]))
         q_ref = tuple(qref_tab[k, i] for i in range(n))
         err = tuple(a - b for a, b in zip(q, q_ref))
@@ -159,11 +198,13 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
         record = (t, x, q, q_ref, u, info.sigma, p_l)
         return record, alive, x_next, cstate_new, status, t_stop, acc
 
-    def period(x, u):
-        """x after one control period under the held input u, and P_L at x."""
-        x, p_l = rk4_period(kern, x, u, h)
+    def period(x, u, terms=None):
+        """x after one control period under the held input u, and P_L at x (`terms`:
+        the arm's at x, for the peeled first stage)."""
+        x, p_l = rk4_period(kern, x, u, h, terms)
         if cfg.substeps > 1:
-            x = jax.lax.fori_loop(1, cfg.substeps, lambda _, y: rk4_period(kern, y, u, h)[0], x)
+            sub = lambda _, y: rk4_period(kern, y, u, h, None if one_loop else kern.terms(y))[0]
+            x = jax.lax.fori_loop(1, cfg.substeps, sub, x)
         return x, p_l
 
     def step(carry, k):
