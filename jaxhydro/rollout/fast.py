@@ -63,11 +63,12 @@ def rk4_period(kern: PlantKernel, x, u, h, first_terms=None):
     def stage(i, carry):
         k, total, p_l = carry
         y = materialize_in_gradient(tuple(a + nodes[i] * h * b for a, b in zip(x, k)))  # read by all of rhs
-        torque, hh, m, _ = kern.terms(y)
-        torque = torque if peeled else materialize(torque)
-        p_new = kern.load_pressure(*kern.split(y), torque)
-        k = kern.xdot(y, u, (torque, hh, m, p_new))
-        p_l = p_l if peeled else tuple(where(i == 0, new, old) for new, old in zip(p_new, p_l))
+        terms = kern.terms(y)
+        if not peeled:  # the torque computed once for the rows, P_L and its selection
+            torque = materialize(terms[0])
+            terms = (torque, *terms[1:3], kern.load_pressure(*kern.split(y), torque))
+            p_l = tuple(where(i == 0, new, old) for new, old in zip(terms[3], p_l))
+        k = kern.xdot(y, u, terms)
         return k, tuple(t + weights[i] * b for t, b in zip(total, k)), p_l
 
     stage = jax.checkpoint(stage, policy=jax.checkpoint_policies.nothing_saveable)
