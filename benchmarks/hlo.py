@@ -34,7 +34,10 @@ def computations(hlo_text: str) -> dict[str, list[str]]:
 
 def thunks(comps: dict, name: str) -> collections.Counter:
     """Thunks by opcode that one run of computation `name` executes; a while loop
-    counts its body times its known trip count (1 when XLA does not know it)."""
+    counts its body times its known trip count (1 when XLA does not know it), a call
+    the computation it calls (under `SMALL_LOOP_FLAGS` XLA wraps each small while loop
+    in one; a profile, `jax.profiler` with ``--xla_cpu_enable_xprof_traceme=true``,
+    shows the loop's fusions run each as its own thunk, trip by trip)."""
     counts = collections.Counter()
     for line in comps[name]:
         m = _INSTRUCTION.match(line)
@@ -45,6 +48,9 @@ def thunks(comps: dict, name: str) -> collections.Counter:
             body, trips = (loop.group(1), int(loop.group(2))) if loop else (re.search(r"body=%([\w.-]+)", line).group(1), 1)
             for op, k in thunks(comps, body).items():
                 counts[op] += trips * k
+        elif m.group(2) == "call":  # a small loop (`_xla.SMALL_LOOP_FLAGS`): its kernels run one by one
+            for op, k in thunks(comps, re.search(r"to_apply=%([\w.-]+)", line).group(1)).items():
+                counts[op] += k
         else:
             counts[m.group(2)] += 1
     return counts

@@ -6,15 +6,15 @@ import jax.numpy as jnp
 from benchmarks import hlo
 
 
-def _program(length):
-    """A time loop of `length` periods with a 3-trip inner loop, as the rollout has."""
+def _program(length, stages=3):
+    """A time loop of `length` periods with a `stages`-trip inner loop, as the rollout has."""
 
     def f(x):
         def stage(i, y):
             return jnp.sin(y) * 1.5 + jnp.sqrt(jnp.abs(y) + i)
 
         def period(c, _):
-            return jax.lax.fori_loop(0, 3, stage, c) * jnp.cos(c), None
+            return jax.lax.fori_loop(0, stages, stage, c) * jnp.cos(c), None
 
         return jax.lax.scan(period, x, None, length=length)[0]
 
@@ -30,6 +30,13 @@ def test_thunk_census_counts_one_period_whatever_the_horizon():
     assert short["total"] == long["total"] and short["by_op"] == long["by_op"]
     assert sum(short["by_op"].values()) == short["total"] == next(iter(short["loops"].values()))
     assert hlo.per_period(_program(50), 120)["total"] == 0
+
+
+def test_thunk_census_weights_the_inner_loop_by_its_trips():
+    """Three more trips of the inner loop add three times its body's thunks, wherever XLA
+    puts that loop (a small loop runs its body from a `call`, kernel by kernel)."""
+    three, six, nine = (hlo.per_period(_program(50, n), 50)["total"] for n in (3, 6, 9))
+    assert six > three and nine - six == six - three
 
 
 def test_arithmetic_census_counts_what_the_program_writes():
