@@ -54,12 +54,17 @@ def batched_like(tree, inputs):
     batched (or has a tangent) from the start is transformed once; one whose carry only
     becomes so inside its body is transformed twice (jax's fixpoints over the carry), and
     nested scans multiply that: tracing a Monte Carlo chunk took 1.06-1.3 s (now 0.7-0.9),
-    the tuning cost's gradient 5.7 s (now 4.0-4.6)."""
+    the tuning cost's gradient 5.7 s (now 4.0-4.6). The zero is sin(sum) * 0, not sum * 0,
+    so that its tangent, cos(sum) dsum * 0, is batched even where only unbatched inputs
+    carry tangents (gains shared by a batch of plants): else the tangents of the carry start
+    unbatched and every scan's batching runs twice (the 1 s gradient benchmark's trace
+    ~10 -> ~7 s, nineteenth session, with `rollout.fast.rk4_period`'s batched zeros)."""
     leaves = [x for x in jax.tree_util.tree_leaves(inputs)
               if isinstance(x, jax.core.Tracer) and jnp.issubdtype(x.dtype, jnp.inexact)]  # fmt: skip
     if not leaves:  # nothing traced: nothing can be batched
         return tree
-    zero = sum(jnp.sum(jnp.where(jnp.isfinite(x), x, 0.0)) for x in leaves) * 0.0
+    total = sum(jnp.sum(jnp.where(jnp.isfinite(x), x, 0.0)) for x in leaves)
+    zero = jnp.sin(total) * 0.0
     return jax.tree_util.tree_map(lambda a: a + zero.astype(jnp.result_type(a)), tree)
 
 

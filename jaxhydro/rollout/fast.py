@@ -76,7 +76,9 @@ def rk4_period(kern: PlantKernel, x, u, h, first_terms=None):
         k1 = kern.xdot(x, u, first_terms)
         start = (k1, tuple(_RK4_WEIGHTS[0] * b for b in k1), ())  # P_L is first_terms'
     else:
-        zeros = tuple(jnp.zeros_like(a) for a in x)
+        # zeros batched (and with tangents) wherever x is, so that the stage loop is batched in
+        # one pass (`utils.batched_like`); XLA folds the select
+        zeros = tuple(jax.lax.select(jnp.zeros(a.shape, bool), a, jnp.zeros_like(a)) for a in x)
         start = (zeros, zeros, zeros[: kern.n_joints])
     _, total, p_l = jax.lax.fori_loop(0, 4 - peeled, stage, start)
     return tuple(a + h * t for a, t in zip(x, total)), first_terms[3] if peeled else p_l
