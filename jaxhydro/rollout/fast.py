@@ -142,9 +142,10 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
     other form), all four stages in one loop, the arm's closed form once per step, less
     for XLA to compile in each of the gradient's copies of the step. The two agree to
     rounding (tested). The 1 s gradient benchmark (batch 64; slow AMD VM, eighteenth
-    session, separate processes): trace 11.6 s, XLA 23.9 s, against 11.1 and 37.1 s with
-    the peeled form (and 7.8 and 23.5 s with the one loop everywhere: JAX traces a
-    custom rule's jvp and partially evaluates it, where it linearizes a scan directly)."""
+    session, separate processes): XLA 23.9 s against 37.1 s with the peeled form. Since
+    the scans' carries start batched (`utils.batched_like`), the custom rule costs the
+    trace nothing measurable against the one loop everywhere (nineteenth session, one
+    process, alternating: 6.0 / 5.1 s against 6.0 / 4.5 s)."""
     return _dispatch(plant, controller, reference, x0, max_error, cfg=cfg, spec=spec)
 
 
