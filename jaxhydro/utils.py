@@ -64,7 +64,7 @@ def batched_like(tree, inputs):
     if not leaves:  # nothing traced: nothing can be batched
         return tree
     total = sum(jnp.sum(jnp.where(jnp.isfinite(x), x, 0.0)) for x in leaves)
-    zero = jnp.sin(total) * 0.0
+    zero = jnp.sin(jnp.where(jnp.isfinite(total), total, 0.0)) * 0.0  # a sum may overflow
     return jax.tree_util.tree_map(lambda a: a + zero.astype(jnp.result_type(a)), tree)
 
 

@@ -295,12 +295,13 @@ def test_gc_paused_restores_the_collector_state_even_on_error():
 def test_batched_like_changes_neither_values_nor_derivatives():
     """`utils.batched_like` adds a zero that depends on the inputs (so that a scan's carry
     starts batched, and with batched tangents, under vmap inside jvp): the tree's values and
-    their derivatives are those of the tree alone, also where an input is huge, inf or NaN."""
+    their derivatives are those of the tree alone, also where inputs are inf, NaN or sum to
+    more than the largest float."""
     from jaxhydro.utils import batched_like
 
     def f(gain, load):
         tree = (gain * 2.0, jnp.asarray(3.0), load**2)
-        return batched_like(tree, (gain, jnp.stack([load, jnp.inf, jnp.nan, 1e300])))
+        return batched_like(tree, (gain, jnp.stack([load, jnp.inf, jnp.nan, 1e308, 1e308])))
 
     loads = jnp.array([0.5, -1.0, 2.0])
     out, tangent = jax.jvp(jax.vmap(f, in_axes=(None, 0)), (0.7, loads), (1.0, jnp.ones(3)))
