@@ -1,11 +1,14 @@
-"""A census of the thunks (kernels) an optimised XLA CPU program runs per control period.
+"""A census of the kernels an optimised XLA CPU program runs per control period.
 
-On XLA's CPU runtime every instruction of a computation that is not bookkeeping
-(parameters, constants, tuples, bitcasts) runs as one thunk: a fusion, a copy, a
-dot, a dynamic-update-slice... At the small batches of gradient tuning the cost of
-a control period follows its thunk count, so this counts them in the text of a
-compiled program (`compiled.as_text()`), loops weighted by their trip counts.
-"""
+Every instruction of a computation that is not bookkeeping (parameters, constants,
+tuples, bitcasts) is one kernel: a fusion, a copy, a dot, a dynamic-update-slice...,
+each a pass over its operands (under vmap, (B,) arrays). Outside small loops each runs
+as a thunk of XLA's CPU runtime; under `jaxhydro._xla.SMALL_LOOP_FLAGS` XLA wraps each
+small while loop in a `call` compiled as one function (a `jax.profiler` trace with
+``--xla_cpu_enable_xprof_traceme=true`` and those flags shows the whole time loop as one
+event), whose kernels run inside it without a dispatch each. This counts the kernels in
+the text of a compiled program (`compiled.as_text()`), loops weighted by their trip
+counts: the work a control period does, pass by pass."""
 
 from __future__ import annotations
 
@@ -33,22 +36,20 @@ def computations(hlo_text: str) -> dict[str, list[str]]:
 
 
 def thunks(comps: dict, name: str) -> collections.Counter:
-    """Thunks by opcode that one run of computation `name` executes; a while loop
+    """Kernels by opcode that one run of computation `name` executes; a while loop
     counts its body times its known trip count (1 when XLA does not know it), a call
-    the computation it calls (under `SMALL_LOOP_FLAGS` XLA wraps each small while loop
-    in one; a profile, `jax.profiler` with ``--xla_cpu_enable_xprof_traceme=true``,
-    shows the loop's fusions run each as its own thunk, trip by trip)."""
+    the kernels of the computation it calls (under `SMALL_LOOP_FLAGS` XLA wraps each
+    small while loop in one)."""
     counts = collections.Counter()
     for line in comps[name]:
         m = _INSTRUCTION.match(line)
         if not m or m.group(2) in NOT_THUNKS:
             continue
         if m.group(2) == "while":
-            loop = _WHILE.search(line)
-            body, trips = (loop.group(1), int(loop.group(2))) if loop else (re.search(r"body=%([\w.-]+)", line).group(1), 1)
+            body, trips = _loop(line)
             for op, k in thunks(comps, body).items():
                 counts[op] += trips * k
-        elif m.group(2) == "call":  # a small loop (`_xla.SMALL_LOOP_FLAGS`): its kernels run one by one
+        elif m.group(2) == "call":  # a small loop (`_xla.SMALL_LOOP_FLAGS`): its kernels, trip by trip
             for op, k in thunks(comps, re.search(r"to_apply=%([\w.-]+)", line).group(1)).items():
                 counts[op] += k
         else:
@@ -56,12 +57,45 @@ def thunks(comps: dict, name: str) -> collections.Counter:
     return counts
 
 
+ARITHMETIC = ("multiply", "add", "subtract", "negate", "divide", "sqrt", "select")
+
+
+def _loop(line):
+    """(body, trips) of a while instruction's line (trips 1 when XLA does not know them)."""
+    loop = _WHILE.search(line)
+    return (loop.group(1), int(loop.group(2))) if loop else (re.search(r"body=%([\w.-]+)", line).group(1), 1)
+
+
+def _arithmetic_in(comps: dict, name: str, memo: dict) -> collections.Counter:
+    """The elementwise `ARITHMETIC` that one run of computation `name` executes, inside its
+    kernels (fused computations) included, loops weighted by their trips."""
+    if name not in memo:
+        counts = collections.Counter()
+        for line in comps[name]:
+            m = _INSTRUCTION.match(line)
+            if not m:
+                continue
+            if m.group(2) == "while":
+                body, trips = _loop(line)
+                counts.update({op: trips * k for op, k in _arithmetic_in(comps, body, memo).items()})
+            elif m.group(2) in ("call", "fusion"):
+                counts.update(_arithmetic_in(comps, re.search(r"(?:to_apply|calls)=%([\w.-]+)", line).group(1), memo))
+            elif m.group(2) in ARITHMETIC:
+                counts[m.group(2)] += 1
+        memo[name] = counts
+    return memo[name]
+
+
 def per_period(hlo_text: str, n_steps: int) -> dict:
-    """Thunks per control period: the bodies of the loops that run once per period (trip
+    """Kernels per control period: the bodies of the loops that run once per period (trip
     count n_steps: the forward time loop, and in a gradient also the backward one), each
-    with its nested loops, by opcode; `loops` gives each such loop's total."""
+    with its nested loops, by opcode; `loops` gives each such loop's total, `arithmetic`
+    the elementwise operations (`ARITHMETIC`) those kernels execute per period, by opcode
+    (each an operation on a (B,) array; XLA's fusion may have copied a shared chain into
+    several kernels, and this counts every copy): the measure that has followed the
+    programs' times on a CPU best (twentieth session)."""
     comps = computations(hlo_text)
-    total, loops = collections.Counter(), {}
+    total, loops, arithmetic, memo = collections.Counter(), {}, collections.Counter(), {}
     for lines in comps.values():
         for line in lines:
             m, loop = _INSTRUCTION.match(line), _WHILE.search(line)
@@ -69,7 +103,9 @@ def per_period(hlo_text: str, n_steps: int) -> dict:
                 body = thunks(comps, loop.group(1))
                 loops[m.group(1)] = sum(body.values())
                 total.update(body)
-    return dict(total=sum(total.values()), by_op=dict(total.most_common()), loops=loops)
+                arithmetic.update(_arithmetic_in(comps, loop.group(1), memo))
+    return dict(total=sum(total.values()), by_op=dict(total.most_common()), loops=loops,
+                arithmetic=sum(arithmetic.values()), arithmetic_by_op=dict(arithmetic.most_common()))  # fmt: skip
 
 
 def arithmetic(hlo_text: str) -> collections.Counter:

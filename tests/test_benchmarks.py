@@ -39,6 +39,16 @@ def test_thunk_census_weights_the_inner_loop_by_its_trips():
     assert six > three and nine - six == six - three
 
 
+def test_arithmetic_per_period_weights_the_inner_loop_by_its_trips():
+    """The arithmetic per period (`per_period`'s, inside the kernels) grows by the same
+    amount for each three more trips of the inner loop, at least the stage's three written
+    operations (a multiply, two adds) per trip, and not with the horizon."""
+    three, six, nine = (hlo.per_period(_program(50, n), 50)["arithmetic"] for n in (3, 6, 9))
+    assert nine - six == six - three >= 3 * 3
+    assert hlo.per_period(_program(120, 3), 120)["arithmetic"] == three
+    assert hlo.per_period(_program(50, 3), 50)["arithmetic_by_op"]["multiply"] >= 3 + 1  # stages, period
+
+
 def test_arithmetic_census_counts_what_the_program_writes():
     """`hlo.arithmetic` counts the multiplies, adds and subtracts of a module's text, its
     reducers' included: exactly those of the lowered program; XLA's optimised program

@@ -24,6 +24,7 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
 
 from ..kernels.plant import PlantKernel
 from ..kernels.scalar import materialize, materialize_in_gradient
@@ -36,6 +37,9 @@ _map = jax.tree_util.tree_map
 
 _RK4_NODES = (0.0, 0.5, 0.5, 1.0)  # stage i starts at x + node_i * h * k_(i-1)
 _RK4_WEIGHTS = (1 / 6, 1 / 3, 1 / 3, 1 / 6)
+# what reverse mode keeps of a rematerialised step (`_run`): each RK4 stage's input k and
+# the period's P_L (`rk4_period`), so that the step's recomputation runs no stage
+_STEP_SAVES = jax.checkpoint_policies.save_only_these_names("rk4_stage_k", "rk4_load_pressure")
 
 
 def rk4_period(kern: PlantKernel, x, u, h, first_terms=None):
@@ -55,7 +59,11 @@ def rk4_period(kern: PlantKernel, x, u, h, first_terms=None):
     Reverse mode stores each stage's carry, not its ~125 intermediates, and recomputes
     the stage (`jax.checkpoint`, nothing saveable; a no-op without differentiation): the
     gradient programs compile 20-30 % faster and run as fast (sixteenth session), and
-    with the sqrt(n) segments they also store 2.5x less."""
+    with the sqrt(n) segments they also store 2.5x less. Where the step around it is
+    rematerialised (`_run`), reverse mode keeps each stage's input k and the one loop's
+    P_L (named here, saved by `_STEP_SAVES`): the recomputed step then runs no stage, and
+    the stages run twice in a gradient (forward, and rematerialised in their backward),
+    not three times."""
     peeled = first_terms is not None
     dtype = jnp.result_type(h, x[0])
     nodes, weights = (jnp.asarray(c[peeled:], dtype) for c in (_RK4_NODES, _RK4_WEIGHTS))
@@ -71,7 +79,12 @@ def rk4_period(kern: PlantKernel, x, u, h, first_terms=None):
         k = kern.xdot(y, u, terms)
         return k, tuple(t + weights[i] * b for t, b in zip(total, k)), p_l
 
-    stage = jax.checkpoint(stage, policy=jax.checkpoint_policies.nothing_saveable)
+    remat = jax.checkpoint(stage, policy=jax.checkpoint_policies.nothing_saveable)
+
+    def stage(i, carry):  # the stage's input k kept by the rematerialised step (`_STEP_SAVES`)
+        k, total, p_l = carry
+        return remat(i, (tuple(checkpoint_name(a, "rk4_stage_k") for a in k), total, p_l))
+
     if peeled:
         k1 = kern.xdot(x, u, first_terms)
         start = (k1, tuple(_RK4_WEIGHTS[0] * b for b in k1), ())  # P_L is first_terms'
@@ -81,7 +94,8 @@ def rk4_period(kern: PlantKernel, x, u, h, first_terms=None):
         zeros = tuple(jax.lax.select(jnp.zeros(a.shape, bool), a, jnp.zeros_like(a)) for a in x)
         start = (zeros, zeros, zeros[: kern.n_joints])
     _, total, p_l = jax.lax.fori_loop(0, 4 - peeled, stage, start)
-    return tuple(a + h * t for a, t in zip(x, total)), first_terms[3] if peeled else p_l
+    p_l = first_terms[3] if peeled else tuple(checkpoint_name(a, "rk4_load_pressure") for a in p_l)
+    return tuple(a + h * t for a, t in zip(x, total)), p_l
 
 
 def _segment_length(count: int) -> int:
@@ -109,7 +123,7 @@ def _run(step, carry, k_start, count: int, checkpoint: bool):
     out. Either way the step is traced once: a separate remainder loop would trace it
     twice and double the compile time."""
     run = lambda c, ks: jax.lax.scan(step, c, ks)[0]
-    remat = jax.checkpoint(step, policy=jax.checkpoint_policies.nothing_saveable)
+    remat = jax.checkpoint(step, policy=_STEP_SAVES)
     if not checkpoint:
         return jax.lax.scan(remat, carry, k_start + jnp.arange(count))[0]
     if count < 4:  # short blocks (save_every < 4): each block one rematerialised unit
