@@ -38,7 +38,10 @@ _map = jax.tree_util.tree_map
 _RK4_NODES = (0.0, 0.5, 0.5, 1.0)  # stage i starts at x + node_i * h * k_(i-1)
 _RK4_WEIGHTS = (1 / 6, 1 / 3, 1 / 3, 1 / 6)
 # what reverse mode keeps of a rematerialised step (`_run`): each RK4 stage's input k and
-# the period's P_L (`rk4_period`), so that the step's recomputation runs no stage
+# the period's P_L (`rk4_period`), so that the step's recomputation runs no stage. Both
+# rematerialisations run inside loops, which keep XLA from merging the recomputation with
+# the forward pass, so they go without JAX's CSE barriers (`prevent_cse=False`; the 1 s
+# gradient benchmark, one process, alternating: 148 vs 152 ms min, compile 24 vs 27 s)
 _STEP_SAVES = jax.checkpoint_policies.save_only_these_names("rk4_stage_k", "rk4_load_pressure")
 
 
@@ -79,7 +82,7 @@ def rk4_period(kern: PlantKernel, x, u, h, first_terms=None):
         k = kern.xdot(y, u, terms)
         return k, tuple(t + weights[i] * b for t, b in zip(total, k)), p_l
 
-    remat = jax.checkpoint(stage, policy=jax.checkpoint_policies.nothing_saveable)
+    remat = jax.checkpoint(stage, policy=jax.checkpoint_policies.nothing_saveable, prevent_cse=False)
 
     def stage(i, carry):  # the stage's input k kept by the rematerialised step (`_STEP_SAVES`)
         k, total, p_l = carry
@@ -107,8 +110,9 @@ def _segment_length(count: int) -> int:
 
 def _run(step, carry, k_start, count: int, checkpoint: bool):
     """`count` steps from index k_start, outputs dropped. Without `checkpoint`, reverse
-    mode stores each step's carry and recomputes the step (`jax.checkpoint`, nothing
-    saveable): ~140 B per sample and step instead of the ~4.5 KB of every intermediate,
+    mode stores each step's carry and its RK4 stages' inputs and recomputes the rest of the
+    step (`jax.checkpoint`, `_STEP_SAVES`): ~450 B per sample and step (~140 B before the
+    stages' inputs were kept, twentieth session) instead of the ~4.5 KB of every intermediate,
     and the backward pass is faster for it (`python -m benchmarks tuning_step`: a tuning
     step 0.78 s, against 1.07 s with the segments below, Intel VM, before the RK4 stages
     were rematerialised in both schemes, `rk4_period`). With `checkpoint`: about
@@ -123,7 +127,7 @@ def _run(step, carry, k_start, count: int, checkpoint: bool):
     out. Either way the step is traced once: a separate remainder loop would trace it
     twice and double the compile time."""
     run = lambda c, ks: jax.lax.scan(step, c, ks)[0]
-    remat = jax.checkpoint(step, policy=_STEP_SAVES)
+    remat = jax.checkpoint(step, policy=_STEP_SAVES, prevent_cse=False)
     if not checkpoint:
         return jax.lax.scan(remat, carry, k_start + jnp.arange(count))[0]
     if count < 4:  # short blocks (save_every < 4): each block one rematerialised unit

@@ -40,7 +40,7 @@ SEGMENTS_FROM_STEPS = 20_000  # horizons (in control periods) whose gradients ru
 def gradient_rollout(plant, controller, reference, uncertainty, t_final=3.0, dt=1e-3,
                      checkpoint: bool | None = None) -> SampleRollout:  # fmt: skip
     """A `SampleRollout` for gradients, nothing saved along the way. Reverse mode keeps
-    each step's carry (~140 B per sample and step: 27 MB for 64 samples over 3 s) and
+    each step's carry and RK4 stage inputs (~450 B per sample and step: 87 MB for 64 samples over 3 s) and
     recomputes the step; with `checkpoint` it runs in sqrt(n) rematerialised segments
     instead (`simulate(checkpoint=True)`), memory sublinear in the horizon, at the cost
     of one more forward pass per segment (`python -m benchmarks tuning_step`, batch 64 on
