@@ -348,8 +348,8 @@ def gradient(horizons, batch, repeats, budget_s, fresh, log, max_temp_gb=12.0):
 
 def thunks(batch, horizon, repeats, budget_s, log):
     """What one control period costs XLA, forward against gradient (the gradient benchmark's
-    cost, per-step rematerialised scheme, one device): thunks per period in the optimised
-    HLO (`hlo.per_period`), XLA's cost analysis (loop bodies counted once), and the two
+    cost, per-step rematerialised scheme, one device): kernels and arithmetic per period in
+    the optimised HLO (`hlo.per_period`), XLA's cost analysis (loop bodies counted once), and the two
     programs timed in alternation. One case, so it always reruns (no --fresh needed)."""
     from . import hlo
 
@@ -375,12 +375,15 @@ def thunks(batch, horizon, repeats, budget_s, log):
     res["ratios"] = dict(
         time_of_minima=t["gradient"]["min_s"] / t["forward"]["min_s"],
         thunks=grad["thunks_per_period"]["total"] / fwd["thunks_per_period"]["total"],
+        arithmetic=grad["thunks_per_period"]["arithmetic"] / fwd["thunks_per_period"]["arithmetic"],
         **{k: grad["cost_analysis"][k] / fwd["cost_analysis"][k] for k in fwd["cost_analysis"] if fwd["cost_analysis"][k]},
     )  # fmt: skip
     common.save("thunks", res)
     log(f"  thunks per period: forward {fwd['thunks_per_period']['total']}, gradient "
         f"{grad['thunks_per_period']['total']} ({res['ratios']['thunks']:.2f}x); time {res['ratios']['time_of_minima']:.2f}x; "
         f"flops {res['ratios']['flops']:.2f}x")  # fmt: skip
+    log(f"  arithmetic per period (`hlo.per_period`): forward {fwd['thunks_per_period']['arithmetic']}, gradient "
+        f"{grad['thunks_per_period']['arithmetic']} ({res['ratios']['arithmetic']:.2f}x)")  # fmt: skip
     for name in compiled:  # what XLA's fusion copied (`hlo.arithmetic`)
         ops = res["programs"][name]["arithmetic_ops"]
         log(f"  {name}: {ops['optimised']} multiplies/adds/subtracts in the optimised program, "
