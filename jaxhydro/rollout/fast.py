@@ -37,12 +37,12 @@ _map = jax.tree_util.tree_map
 
 _RK4_NODES = (0.0, 0.5, 0.5, 1.0)  # stage i starts at x + node_i * h * k_(i-1)
 _RK4_WEIGHTS = (1 / 6, 1 / 3, 1 / 3, 1 / 6)
-# what reverse mode keeps of a rematerialised step (`_run`): each RK4 stage's input k and
-# the period's P_L (`rk4_period`), so that the step's recomputation runs no stage. Both
+# what reverse mode keeps of a rematerialised step (`_run`): each RK4 stage's motor jerks
+# and the period's P_L (`rk4_period`), so that the step's recomputation runs no stage. Both
 # rematerialisations run inside loops, which keep XLA from merging the recomputation with
 # the forward pass, so they go without JAX's CSE barriers (`prevent_cse=False`; the 1 s
 # gradient benchmark, one process, alternating: 148 vs 152 ms min, compile 24 vs 27 s)
-_STEP_SAVES = jax.checkpoint_policies.save_only_these_names("rk4_stage_k", "rk4_load_pressure")
+_STEP_SAVES = jax.checkpoint_policies.save_only_these_names("rk4_stage_jerk", "rk4_load_pressure")
 
 
 def rk4_period(kern: PlantKernel, x, u, h, first_terms=None):
@@ -63,10 +63,13 @@ def rk4_period(kern: PlantKernel, x, u, h, first_terms=None):
     the stage (`jax.checkpoint`, nothing saveable; a no-op without differentiation): the
     gradient programs compile 20-30 % faster and run as fast (sixteenth session), and
     with the sqrt(n) segments they also store 2.5x less. Where the step around it is
-    rematerialised (`_run`), reverse mode keeps each stage's input k and the one loop's
-    P_L (named here, saved by `_STEP_SAVES`): the recomputed step then runs no stage, and
-    the stages run twice in a gradient (forward, and rematerialised in their backward),
-    not three times."""
+    rematerialised (`_run`), reverse mode keeps each stage's motor jerks and the one loop's
+    P_L (named here, saved by `_STEP_SAVES`): the rest of a stage's k is (thm', thm'') of
+    its state, so the recomputed step regains every stage's input from x and the jerks by
+    a few multiply-adds and runs no stage; the stages run twice in a gradient (forward, and
+    rematerialised in their backward), not three times (twentieth session, one process,
+    alternating: the 1 s gradient benchmark 153 vs 179 ms; keeping the whole k, 3x the
+    jerks, as fast or 1-5 % slower, with 0.029 instead of 0.017 GB)."""
     peeled = first_terms is not None
     dtype = jnp.result_type(h, x[0])
     nodes, weights = (jnp.asarray(c[peeled:], dtype) for c in (_RK4_NODES, _RK4_WEIGHTS))
@@ -82,11 +85,14 @@ def rk4_period(kern: PlantKernel, x, u, h, first_terms=None):
         k = kern.xdot(y, u, terms)
         return k, tuple(t + weights[i] * b for t, b in zip(total, k)), p_l
 
-    remat = jax.checkpoint(stage, policy=jax.checkpoint_policies.nothing_saveable, prevent_cse=False)
+    remat = jax.checkpoint(stage, policy=jax.checkpoint_policies.nothing_saveable,
+                           prevent_cse=False)  # fmt: skip
 
-    def stage(i, carry):  # the stage's input k kept by the rematerialised step (`_STEP_SAVES`)
-        k, total, p_l = carry
-        return remat(i, (tuple(checkpoint_name(a, "rk4_stage_k") for a in k), total, p_l))
+    def stage(i, carry):  # k = (thm', thm'', jerk) per joint (`PlantKernel.xdot`); jerks kept
+        k, total, p_l = remat(i, carry)
+        k = tuple(checkpoint_name(a, "rk4_stage_jerk") if j % 3 == 2 else a
+                  for j, a in enumerate(k))  # fmt: skip
+        return k, total, p_l
 
     if peeled:
         k1 = kern.xdot(x, u, first_terms)
@@ -110,9 +116,9 @@ def _segment_length(count: int) -> int:
 
 def _run(step, carry, k_start, count: int, checkpoint: bool):
     """`count` steps from index k_start, outputs dropped. Without `checkpoint`, reverse
-    mode stores each step's carry and its RK4 stages' inputs and recomputes the rest of the
-    step (`jax.checkpoint`, `_STEP_SAVES`): ~450 B per sample and step (~140 B before the
-    stages' inputs were kept, twentieth session) instead of the ~4.5 KB of every intermediate,
+    mode stores each step's carry and its RK4 stages' jerks and recomputes the rest of the
+    step (`jax.checkpoint`, `_STEP_SAVES`): ~270 B per sample and step (~140 B before the
+    jerks were kept, twentieth session) instead of the ~4.5 KB of every intermediate,
     and the backward pass is faster for it (`python -m benchmarks tuning_step`: a tuning
     step 0.78 s, against 1.07 s with the segments below, Intel VM, before the RK4 stages
     were rematerialised in both schemes, `rk4_period`). With `checkpoint`: about
