@@ -117,7 +117,7 @@ def _segment_length(count: int) -> int:
 def _run(step, carry, k_start, count: int, checkpoint: bool):
     """`count` steps from index k_start, outputs dropped. Without `checkpoint`, reverse
     mode stores each step's carry and its RK4 stages' jerks and recomputes the rest of the
-    step (`jax.checkpoint`, `_STEP_SAVES`): ~270 B per sample and step (~140 B before the
+    step (`jax.checkpoint`, `_STEP_SAVES`): ~260 B per sample and step (~140 B before the
     jerks were kept, twentieth session) instead of the ~4.5 KB of every intermediate,
     and the backward pass is faster for it (`python -m benchmarks tuning_step`: a tuning
     step 0.78 s, against 1.07 s with the segments below, Intel VM, before the RK4 stages

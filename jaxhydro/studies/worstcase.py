@@ -40,7 +40,7 @@ SEGMENTS_FROM_STEPS = 20_000  # horizons (in control periods) whose gradients ru
 def gradient_rollout(plant, controller, reference, uncertainty, t_final=3.0, dt=1e-3,
                      checkpoint: bool | None = None) -> SampleRollout:  # fmt: skip
     """A `SampleRollout` for gradients, nothing saved along the way. Reverse mode keeps
-    each step's carry and its RK4 stages' jerks (~270 B per sample and step: 52 MB for 64
+    each step's carry and its RK4 stages' jerks (~260 B per sample and step: 50 MB for 64
     samples over 3 s) and recomputes the step; with `checkpoint` it runs in sqrt(n)
     rematerialised segments instead (`simulate(checkpoint=True)`), memory sublinear in the
     horizon, at the cost of one more forward pass per segment (`python -m benchmarks
