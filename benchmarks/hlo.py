@@ -35,28 +35,6 @@ def computations(hlo_text: str) -> dict[str, list[str]]:
     return comps
 
 
-def thunks(comps: dict, name: str) -> collections.Counter:
-    """Kernels by opcode that one run of computation `name` executes; a while loop
-    counts its body times its known trip count (1 when XLA does not know it), a call
-    the kernels of the computation it calls (under `SMALL_LOOP_FLAGS` XLA wraps each
-    small while loop in one)."""
-    counts = collections.Counter()
-    for line in comps[name]:
-        m = _INSTRUCTION.match(line)
-        if not m or m.group(2) in NOT_THUNKS:
-            continue
-        if m.group(2) == "while":
-            body, trips = _loop(line)
-            for op, k in thunks(comps, body).items():
-                counts[op] += trips * k
-        elif m.group(2) == "call":  # a small loop (`_xla.SMALL_LOOP_FLAGS`): its kernels, trip by trip
-            for op, k in thunks(comps, re.search(r"to_apply=%([\w.-]+)", line).group(1)).items():
-                counts[op] += k
-        else:
-            counts[m.group(2)] += 1
-    return counts
-
-
 ARITHMETIC = ("multiply", "add", "subtract", "negate", "divide", "sqrt", "select")
 
 
@@ -66,24 +44,41 @@ def _loop(line):
     return (loop.group(1), int(loop.group(2))) if loop else (re.search(r"body=%([\w.-]+)", line).group(1), 1)
 
 
-def _arithmetic_in(comps: dict, name: str, memo: dict) -> collections.Counter:
-    """The elementwise `ARITHMETIC` that one run of computation `name` executes, inside its
-    kernels (fused computations) included, loops weighted by their trips."""
+def _census(comps: dict, name: str, counted, enter: tuple, memo: dict) -> collections.Counter:
+    """The instructions (by opcode) for which `counted(opcode)` holds that one run of
+    computation `name` executes: a while loop counts its body times its known trip count
+    (`_loop`), the opcodes in `enter` (call, fusion) the computation they call."""
     if name not in memo:
         counts = collections.Counter()
         for line in comps[name]:
             m = _INSTRUCTION.match(line)
             if not m:
                 continue
-            if m.group(2) == "while":
+            op = m.group(2)
+            if op == "while":
                 body, trips = _loop(line)
-                counts.update({op: trips * k for op, k in _arithmetic_in(comps, body, memo).items()})
-            elif m.group(2) in ("call", "fusion"):
-                counts.update(_arithmetic_in(comps, re.search(r"(?:to_apply|calls)=%([\w.-]+)", line).group(1), memo))
-            elif m.group(2) in ARITHMETIC:
-                counts[m.group(2)] += 1
+                counts.update({o: trips * k for o, k in _census(comps, body, counted, enter, memo).items()})
+            elif op in enter:
+                callee = re.search(r"(?:to_apply|calls)=%([\w.-]+)", line).group(1)
+                counts.update(_census(comps, callee, counted, enter, memo))
+            elif counted(op):
+                counts[op] += 1
         memo[name] = counts
     return memo[name]
+
+
+def thunks(comps: dict, name: str) -> collections.Counter:
+    """Kernels by opcode that one run of computation `name` executes; a while loop
+    counts its body times its known trip count (1 when XLA does not know it), a call
+    the kernels of the computation it calls (under `SMALL_LOOP_FLAGS` XLA wraps each
+    small while loop in one)."""
+    return _census(comps, name, lambda op: op not in NOT_THUNKS, ("call",), {})
+
+
+def _arithmetic_in(comps: dict, name: str, memo: dict) -> collections.Counter:
+    """The elementwise `ARITHMETIC` that one run of computation `name` executes, inside its
+    kernels (fused computations) included, loops weighted by their trips."""
+    return _census(comps, name, lambda op: op in ARITHMETIC, ("call", "fusion"), memo)
 
 
 def per_period(hlo_text: str, n_steps: int) -> dict:

@@ -33,8 +33,8 @@ def test_thunk_census_counts_one_period_whatever_the_horizon():
 
 
 def test_thunk_census_weights_the_inner_loop_by_its_trips():
-    """Three more trips of the inner loop add three times its body's thunks, wherever XLA
-    puts that loop (a small loop runs its body from a `call`, kernel by kernel)."""
+    """Three more trips of the inner loop add three times its body's kernels, wherever XLA
+    puts that loop (a small loop is wrapped in a `call`, its body's kernels run each trip)."""
     three, six, nine = (hlo.per_period(_program(50, n), 50)["total"] for n in (3, 6, 9))
     assert six > three and nine - six == six - three
 

@@ -42,7 +42,8 @@ _RK4_WEIGHTS = (1 / 6, 1 / 3, 1 / 3, 1 / 6)
 # rematerialisations run inside loops, which keep XLA from merging the recomputation with
 # the forward pass, so they go without JAX's CSE barriers (`prevent_cse=False`; the 1 s
 # gradient benchmark, one process, alternating: 148 vs 152 ms min, compile 24 vs 27 s)
-_STEP_SAVES = jax.checkpoint_policies.save_only_these_names("rk4_stage_jerk", "rk4_load_pressure")
+_JERK, _LOAD_PRESSURE = "rk4_stage_jerk", "rk4_load_pressure"  # `checkpoint_name`s in `rk4_period`
+_STEP_SAVES = jax.checkpoint_policies.save_only_these_names(_JERK, _LOAD_PRESSURE)
 
 
 def rk4_period(kern: PlantKernel, x, u, h, first_terms=None):
@@ -90,7 +91,7 @@ def rk4_period(kern: PlantKernel, x, u, h, first_terms=None):
 
     def stage(i, carry):  # k = (thm', thm'', jerk) per joint (`PlantKernel.xdot`); jerks kept
         k, total, p_l = remat(i, carry)
-        k = tuple(checkpoint_name(a, "rk4_stage_jerk") if j % 3 == 2 else a
+        k = tuple(checkpoint_name(a, _JERK) if j % 3 == 2 else a
                   for j, a in enumerate(k))  # fmt: skip
         return k, total, p_l
 
@@ -103,7 +104,7 @@ def rk4_period(kern: PlantKernel, x, u, h, first_terms=None):
         zeros = tuple(jax.lax.select(jnp.zeros(a.shape, bool), a, jnp.zeros_like(a)) for a in x)
         start = (zeros, zeros, zeros[: kern.n_joints])
     _, total, p_l = jax.lax.fori_loop(0, 4 - peeled, stage, start)
-    p_l = first_terms[3] if peeled else tuple(checkpoint_name(a, "rk4_load_pressure") for a in p_l)
+    p_l = first_terms[3] if peeled else tuple(checkpoint_name(a, _LOAD_PRESSURE) for a in p_l)
     return tuple(a + h * t for a, t in zip(x, total)), p_l
 
 
