@@ -396,7 +396,7 @@ def tuning_step(batch, repeats, budget_s, fresh, log, t_final=T_FINAL):
     objective (PISMC's 13 fixed gains, paper's uncertainty, batch sharded over the local
     devices) against `tuning.forward` of the same batch, for each reverse-mode scheme of
     the loop: sqrt(n) segments (`checkpoint=True`) and per-step rematerialisation (what
-    tuning uses below `worstcase.SEGMENTS_FROM_STEPS` periods); and the tail step of
+    tuning uses while it keeps at most 1 GB, `worstcase.use_segments`); and the tail step of
     `tune(tail=16)` (per-step scheme: a forward pass over the batch, the reverse pass over
     its 16 costliest samples, `tuning.tail_value_and_grad`; at the exact CVaR of 10 % the
     same gradient for batches up to 160). The first call of each (trace + compile + run) is

@@ -187,6 +187,24 @@ def _close(a, b):
 
 
 # --- gradient studies -------------------------------------------------------------
+def test_gradients_run_in_segments_where_the_per_step_scheme_would_keep_too_much(plant0, pismc):
+    """The reverse-mode scheme follows the memory the per-step scheme would keep (batch x
+    periods x `BYTES_PER_SAMPLE_STEP`), not the horizon alone: the default batch over the
+    paper's 3 s stays per step, a batch of 1,024 over 20 s goes to segments, and the switch
+    sits where the estimate crosses `SEGMENTS_FROM_BYTES`."""
+    unc = Uncertainty.paper_default()
+    per_step = lambda steps, batch: steps * batch * worstcase.BYTES_PER_SAMPLE_STEP
+    edge = int(worstcase.SEGMENTS_FROM_BYTES // (64 * worstcase.BYTES_PER_SAMPLE_STEP))
+    assert per_step(edge, 64) <= worstcase.SEGMENTS_FROM_BYTES < per_step(edge + 1, 64)
+    assert not worstcase.use_segments(edge) and worstcase.use_segments(edge + 1)  # the default batch: 64
+    assert not worstcase.use_segments(edge, 64) and worstcase.use_segments(edge // 16 + 1, 1024)
+    assert not worstcase.use_segments(3_000) and worstcase.use_segments(20_000, 1024)
+    for batch, segments in ((None, False), (10**7, True)):  # 10^7 samples over T_SHORT: 1.3 TB
+        ro = worstcase.gradient_rollout(plant0, pismc["pismc"], REF, unc, T_SHORT, batch=batch)
+        assert ro.cfg.checkpoint is segments
+        assert ro.cfg.save_every == ro.cfg.n_steps  # nothing saved along the way
+
+
 def test_sensitivity_matches_central_differences_and_ascent_never_loses(plant0, pismc):
     unc = Uncertainty.paper_default()
     ro = worstcase.gradient_rollout(plant0, pismc["pismc"], REF, unc, T_SHORT)

@@ -37,7 +37,8 @@ def gradient_studies(plant, controller, reference, uncertainty, mc: montecarlo.M
     the projected ascent. Its rollouts count the candidates' scoring too."""
     m = mc.metrics[name]
     cfg = mc.summary
-    ro = worstcase.gradient_rollout(plant, controller, reference, uncertainty, cfg["t_final"], cfg["dt"])
+    ro = worstcase.gradient_rollout(plant, controller, reference, uncertainty, cfg["t_final"], cfg["dt"],
+                                    batch=max(starts + vertices, sensitivity_batch))  # the most scored at once
     ok = m["status"] == Status.FINISHED
     score = (m["max_error"] if objective == "max" else m["rms_error"]).max(axis=1)
     order = np.flatnonzero(ok)[np.argsort(-score[ok])]

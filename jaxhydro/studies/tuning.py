@@ -364,15 +364,16 @@ class Objective(eqx.Module):
 
 
 def make_objective(plant, gains, reference, uncertainty, t_final=3.0, dt=1e-3, cost: Cost | None = None,
-                   devices=None, checkpoint: bool | None = None) -> Objective:  # fmt: skip
+                   devices=None, checkpoint: bool | None = None, batch: int | None = None) -> Objective:  # fmt: skip
     """The batch cost `objective(gains, draws) -> (cost, aux)` of `tune`, for gains of the
     kind of `gains` (the start), plants from `uncertainty` around the nominal `plant`; a
     batch that divides evenly, 8 or more samples per device, is split over `devices`
     (default: the local devices). `checkpoint`: the reverse-mode scheme of the loop
-    (`worstcase.gradient_rollout`; None: chosen by the horizon)."""
+    (`worstcase.gradient_rollout`; None: chosen by the memory it would keep for `batch`
+    samples, the most differentiated at once, `worstcase.use_segments`)."""
     from .worstcase import _Hashable, _Values, gradient_rollout
 
-    ro = gradient_rollout(plant, gains.design(plant, reference), reference, uncertainty, t_final, dt, checkpoint)
+    ro = gradient_rollout(plant, gains.design(plant, reference), reference, uncertainty, t_final, dt, checkpoint, batch)
     return Objective(ro, reference, plant, _Values(_Hashable(uncertainty), plant), cost if cost is not None else Cost(),
                      float(t_final), jnp.linspace(0.0, t_final, 61),
                      Mesh(np.array(devices or jax.local_devices()), ("batch",)))  # fmt: skip
@@ -568,7 +569,7 @@ def tune(plant, controller: str, reference, uncertainty, *, method="adam", optim
     fresh_samples = fresh_samples and method == "adam"
     optimizer = optax.chain(optax.clip_by_global_norm(clip), optimizer or optax.adam(0.02)) if method == "adam" else _LBFGS
     gains0 = initial_gains(controller, plant, reference, init, tune_c3, schedule, t_final)
-    objective = make_objective(plant, gains0, reference, uncertainty, t_final, dt, cost)
+    objective = make_objective(plant, gains0, reference, uncertainty, t_final, dt, cost, batch=batch + vertices)
     eval_draws = evaluation_draws(uncertainty, plant, seed, eval_batch or batch, eval_vertices)
     fixed = training_draws(uncertainty, plant, seed, batch, vertices=vertices)
     tail = tail if 0 < tail < _size(fixed) else 0  # a tail of the whole batch is the plain gradient
@@ -956,7 +957,7 @@ def _compare(plant, controller, reference, uncertainty, res, batch, seed, t_fina
     and the cost-against-budget and cost-against-wall-time figures."""
     from .. import plotting
 
-    objective = make_objective(plant, res.start, reference, uncertainty, t_final, dt, cost)
+    objective = make_objective(plant, res.start, reference, uncertainty, t_final, dt, cost, batch=batch + vertices)
     draws = training_draws(uncertainty, plant, seed, batch, vertices=vertices)
     tail = next((h["tail"] for h in res.history if "tail" in h), 0)
     ratio = gradient_cost_ratio(objective, res.start, draws, tail=tail)

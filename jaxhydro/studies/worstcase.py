@@ -34,21 +34,35 @@ from .batch import SampleRollout
 OBJECTIVES = ("max", "rms")  # index 0 and 1 of errors_and_gradients' outputs
 
 
-SEGMENTS_FROM_STEPS = 20_000  # horizons (in control periods) whose gradients run in sqrt(n) segments
+# the per-step scheme's reverse-mode memory: each step's carry and its RK4 stages' jerks per
+# sample (`python -m benchmarks gradient`: 0.017 / 0.050 / 0.165 GB at 1 / 3 / 10 s, batch 64)
+BYTES_PER_SAMPLE_STEP = 260
+SEGMENTS_FROM_BYTES = 1e9  # reverse passes estimated above this run in sqrt(n) segments
+DEFAULT_GRADIENT_BATCH = 64  # the batch assumed where a caller does not give one (tuning's default)
+
+
+def use_segments(n_steps: int, batch: int | None = None) -> bool:
+    """Whether a gradient over `batch` samples (default `DEFAULT_GRADIENT_BATCH`) of
+    `n_steps` control periods runs in sqrt(n) segments: where the per-step scheme would keep
+    more than `SEGMENTS_FROM_BYTES` (`BYTES_PER_SAMPLE_STEP` per sample and period; at batch
+    64 from ~60,000 periods on, at 1,024 from ~3,800)."""
+    batch = DEFAULT_GRADIENT_BATCH if batch is None else batch
+    return batch * n_steps * BYTES_PER_SAMPLE_STEP > SEGMENTS_FROM_BYTES
 
 
 def gradient_rollout(plant, controller, reference, uncertainty, t_final=3.0, dt=1e-3,
-                     checkpoint: bool | None = None) -> SampleRollout:  # fmt: skip
+                     checkpoint: bool | None = None, batch: int | None = None) -> SampleRollout:  # fmt: skip
     """A `SampleRollout` for gradients, nothing saved along the way. Reverse mode keeps
     each step's carry and its RK4 stages' jerks (~260 B per sample and step: 50 MB for 64
     samples over 3 s) and recomputes the step; with `checkpoint` it runs in sqrt(n)
     rematerialised segments instead (`simulate(checkpoint=True)`), memory sublinear in the
     horizon, at the cost of one more forward pass per segment (`python -m benchmarks
     tuning_step`, batch 64 on 2 devices, 3 s: 0.168 s against 0.148 s per step). None:
-    segments from SEGMENTS_FROM_STEPS periods on."""
+    segments where the per-step scheme would keep more than `SEGMENTS_FROM_BYTES` for
+    `batch` samples, the most differentiated at once (`use_segments`)."""
     n_steps = int(round(t_final / dt))
     if checkpoint is None:
-        checkpoint = n_steps >= SEGMENTS_FROM_STEPS
+        checkpoint = use_segments(n_steps, batch)
     return SampleRollout.build(plant, controller, reference, uncertainty, t_final, dt, save_every=n_steps,
                                checkpoint=checkpoint)  # fmt: skip
 
