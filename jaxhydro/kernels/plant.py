@@ -86,8 +86,13 @@ class PlantKernel:
         return self.spec.n_joints
 
     def split(self, x):
-        """(thm, thm', thm'') per joint from the state tuple."""
+        """(thm, thm', thm'') per joint from the state tuple (or their rates from Xdot's)."""
         return x[0::3], x[1::3], x[2::3]
+
+    @staticmethod
+    def join(thm, thm_d, thm_dd):
+        """The state tuple (or Xdot's) from its three components per joint: `split`'s inverse."""
+        return tuple(a for joint in zip(thm, thm_d, thm_dd) for a in joint)
 
     def load_pressure(self, thm, thm_d, thm_dd, torque):
         """P_L per joint (Pa) from the motor state and the link torque (docs/model.md 2)."""
@@ -153,11 +158,7 @@ class PlantKernel:
         """Xdot of (16) at state x under the applied input u (within the valve limit)."""
         _, thm_d, thm_dd = self.split(x)
         rows = [r + g * v for r, g, v in zip(self._drift_rows(x, terms), self._valve(terms[3], u), u)]
-        jerk = s.spd_solve(self._j_tot(terms[2]), rows)
-        out = []
-        for i in range(self.n_joints):
-            out += [thm_d[i], thm_dd[i], jerk[i]]
-        return tuple(out)
+        return self.join(thm_d, thm_dd, s.spd_solve(self._j_tot(terms[2]), rows))
 
     def drift_and_input_matrix(self, x, u):
         """(f_r, B_r) with motor jerk = f_r(X) + B_r(X, sgn U) U (docs/model.md 3), as

@@ -91,9 +91,8 @@ def rk4_period(kern: PlantKernel, x, u, h, first_terms=None):
 
     def stage(i, carry):  # k = (thm', thm'', jerk) per joint (`PlantKernel.xdot`); jerks kept
         k, total, p_l = remat(i, carry)
-        k = tuple(checkpoint_name(a, _JERK) if j % 3 == 2 else a
-                  for j, a in enumerate(k))  # fmt: skip
-        return k, total, p_l
+        rate, accel, jerk = kern.split(k)
+        return kern.join(rate, accel, tuple(checkpoint_name(a, _JERK) for a in jerk)), total, p_l
 
     if peeled:
         k1 = kern.xdot(x, u, first_terms)
@@ -216,7 +215,7 @@ def _rollout(plant, controller, reference, x0, max_error, *, cfg, spec, one_loop
             *arm_terms, p_l = kern.terms(x)
             p_l = materialize(p_l)
             x_next = period(x, u, (*arm_terms, p_l))[0] if advance else None
-        q = tuple(g * a for g, a in zip(ng, x[0::3]))
+        q = tuple(g * a for g, a in zip(ng, kern.split(x)[0]))
         q_ref = tuple(qref_tab[k, i] for i in range(n))
         err = tuple(a - b for a, b in zip(q, q_ref))
         code = sample_check(x, err, p_l, p_supply, max_error)
@@ -260,7 +259,7 @@ def _rollout(plant, controller, reference, x0, max_error, *, cfg, spec, one_loop
     x = tuple(x0[i] for i in range(3 * n))
     cstate = controller.init(jnp.zeros((), dtype), x0, reference)
     t_final = cfg.n_steps * dt
-    carry = (x, cstate, jnp.asarray(Status.FINISHED), t_final, Acc.zeros(jnp.stack(x[0::3])))
+    carry = (x, cstate, jnp.asarray(Status.FINISHED), t_final, Acc.zeros(jnp.stack(kern.split(x)[0])))
     z = jnp.zeros((), dtype)
     blank = (z, (z,) * (3 * n), (z,) * n, (z,) * n, (z,) * n, jnp.zeros(n, dtype), (z,) * n)  # a record
     carry = batched_like(carry + (blank,), (plant, controller, reference, x0))
