@@ -124,7 +124,7 @@ def test_power_balance_along_simulated_motion(plant10):
     y0 = jnp.array([-0.8, -1.5, -0.5, 0.5, 0.2, -0.3, 0.0])
     ts = jnp.linspace(0, 1.0, 11)
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_arm_forward_dynamics(plant10, torque_fn)),
+        diffrax.ODETerm(jax.jit(_arm_forward_dynamics(plant10, torque_fn))),  # traced once (test_plant._solve)
         diffrax.Tsit5(), 0.0, 1.0, 1e-3, y0,
         saveat=diffrax.SaveAt(ts=ts),
         stepsize_controller=diffrax.PIDController(rtol=1e-12, atol=1e-12),

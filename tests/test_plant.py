@@ -40,8 +40,10 @@ def input_signal(t):
 
 
 def _solve(rhs, y0, ts):
+    # rhs jitted: diffrax traces its vector field several times, and each trace after the
+    # first finds this one traced (JAX's cache: the test's tracing ~8 s -> ~4 s)
     return diffrax.diffeqsolve(
-        diffrax.ODETerm(rhs), diffrax.Dopri8(), ts[0], ts[-1], 1e-4, y0,
+        diffrax.ODETerm(jax.jit(rhs)), diffrax.Dopri8(), ts[0], ts[-1], 1e-4, y0,
         saveat=diffrax.SaveAt(ts=ts),
         stepsize_controller=diffrax.PIDController(rtol=1e-12, atol=1e-12),
         max_steps=200_000,

@@ -42,9 +42,17 @@ class RK4(diffrax.AbstractERK):
         return 4
 
 
+@eqx.filter_jit
+def _plant_rhs_traced_once(plant, x, u):
+    """`plant.rhs` as a jitted function of its own: diffrax traces a vector field several
+    times (shapes, the solver's state, its stages), and each call after the first finds
+    this one traced (JAX's cache); XLA inlines the calls."""
+    return plant.rhs(x, u)
+
+
 def _integrate_period(plant, solver, x, u, t0, dt, substeps):
     """x(t0 + dt) under the held input u: `substeps` fixed solver steps."""
-    term = diffrax.ODETerm(lambda t, y, args: plant.rhs(y, args))
+    term = diffrax.ODETerm(lambda t, y, args: _plant_rhs_traced_once(plant, y, args))
     h = dt / substeps
 
     def one(i, carry):
@@ -121,21 +129,27 @@ def _plant_rhs(plant, spec):
     return lambda x, u: jnp.stack(kern.rhs(tuple(x), tuple(saturate(u, plant.u_max))))
 
 
+@eqx.filter_jit
+def _closed_loop_rhs(t, y, plant, controller, reference, spec):
+    """d(x, xi)/dt of the continuous loop, jitted so that diffrax's repeated traces of its
+    vector field find it traced (`_plant_rhs_traced_once`)."""
+    x, xi = y
+    xd, jd = controller.desired(t, reference)
+    now = controller.at(t)
+    u, _ = now.law(x, xd, jd, xi)
+    return _plant_rhs(plant, spec)(x, u), now.integrand(x, xd)
+
+
 def _simulate_continuous(plant, controller, reference, x0, max_error, cfg, spec=None) -> SimResult:
     dtype = x0.dtype
     n = plant.n_joints
-    plant_rhs = _plant_rhs(plant, spec)
 
     def control(t, x, xi):
         xd, jd = controller.desired(t, reference)
         return controller.at(t).law(x, xd, jd, xi)
 
     def rhs(t, y, args):
-        x, xi = y
-        xd, jd = controller.desired(t, reference)
-        now = controller.at(t)
-        u, _ = now.law(x, xd, jd, xi)
-        return plant_rhs(x, u), now.integrand(x, xd)
+        return _closed_loop_rhs(t, y, plant, controller, reference, spec)
 
     t0 = jnp.zeros((), dtype)
     xd0, _ = controller.desired(t0, reference)
