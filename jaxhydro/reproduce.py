@@ -14,6 +14,7 @@ metrics.json (one record per controller, payload and joint) and report.json
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
 import pathlib
 import time
@@ -54,6 +55,35 @@ def check_gains(gains: dict) -> None:
                              "gains (run a schedule with jaxhydro montecarlo --gains, or jh.simulate)")  # fmt: skip
 
 
+def _tv(runs, name, i) -> float:
+    """TV(U) of run `name` at payload index i, summed over the joints (V)."""
+    return float(jnp.sum(runs[name][i].summary.u_total_variation))
+
+
+def _figures(out, runs, plant):
+    """Figures 1-5 from the closed-loop runs (name -> one result per payload)."""
+    at = lambda name, i: runs[name][i]
+    plotting.tracking({"PISMC": at("PISMC", 0), "IJC": at("IJC", 0)}, out / "fig1_tracking.png",
+                      "Fig. 1: joint tracking, payload 0 kg (PISMC and IJC on the reference)")
+    plotting.errors({"PISMC": at("PISMC", 0), "IJC": at("IJC", 0)}, out / "fig2_error_0kg.png",
+                    "Fig. 2: tracking error, payload 0 kg")
+    plotting.errors({"PISMC": at("PISMC", 1), "IJC": at("IJC", 1)}, out / "fig3_error_10kg.png",
+                    "Fig. 3: tracking error, payload 10 kg")
+    plotting.inputs_and_pressures(
+        {f"{c} {xi:.0f} kg": at(c, i) for c in ("PISMC", "IJC") for i, xi in enumerate(PAYLOADS)},
+        out / "fig4_inputs_pressures.png", "Valve inputs and load pressures, 0 and 10 kg",
+        u_max=float(plant.u_max), p_supply=float(plant.actuators.Ps[0]),
+    )  # fmt: skip
+    unit_name = f"unit vector sigma/||sigma|| (TV(U) {_tv(runs, 'PISMC unit-vector', 1):.3g} V)"
+    bl_name = f"boundary layer delta = 2e4 (TV(U) {_tv(runs, 'PISMC', 1):.3g} V)"
+    plotting.inputs_and_pressures(
+        {unit_name: at("PISMC unit-vector", 1), bl_name: at("PISMC", 1)},
+        out / "fig5_chattering.png", "PISMC chattering at 10 kg, same gammas (1e3, 1e5, 1e5)",
+        u_max=float(plant.u_max), p_supply=float(plant.actuators.Ps[0]),
+        styles={unit_name: dict(color="C1", lw=0.4, alpha=0.6), bl_name: dict(color="C0", lw=1.5)},
+    )  # fmt: skip
+
+
 def run(out_dir="reproduce_out", log=print, gains: dict | None = None) -> dict:
     """Run the study, write figures and JSON into out_dir, return the report dict.
 
@@ -81,6 +111,11 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None) -> dict:
     log(f"  rollout programs compiled ({time.perf_counter() - start:.1f} s)")
     runs = {name: _batched(plant, c, ref, PAYLOADS) for name, c in ctrls.items()}
     log(f"  closed-loop runs done ({time.perf_counter() - start:.1f} s)")
+    # the figures drawn on a thread of their own meanwhile: the analysis below is mostly XLA's
+    # compiling and running, which releases Python's lock (analysis and figures 12.4 -> 10.0 s)
+    figures = concurrent.futures.ThreadPoolExecutor(max_workers=1)
+    drawn = figures.submit(_figures, out, dict(runs), plant)
+    figures.shutdown(wait=False)
 
     # uncertainty bounds and certified gammas (docs/model.md 4-5)
     bounds = design.uncertainty_bounds(plant, ctrls["PISMC"], ref, payloads=np.linspace(0, 10, 11))
@@ -102,29 +137,7 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None) -> dict:
     }
     rows = [rec for name, rs in runs.items() for xi, r in zip(PAYLOADS, rs) for rec in metrics.records(r, name, xi)]
     elapsed_runs = time.perf_counter() - start
-
-    # figures
-    at = lambda name, i: runs[name][i]
-    plotting.tracking({"PISMC": at("PISMC", 0), "IJC": at("IJC", 0)}, out / "fig1_tracking.png",
-                      "Fig. 1: joint tracking, payload 0 kg (PISMC and IJC on the reference)")
-    plotting.errors({"PISMC": at("PISMC", 0), "IJC": at("IJC", 0)}, out / "fig2_error_0kg.png",
-                    "Fig. 2: tracking error, payload 0 kg")
-    plotting.errors({"PISMC": at("PISMC", 1), "IJC": at("IJC", 1)}, out / "fig3_error_10kg.png",
-                    "Fig. 3: tracking error, payload 10 kg")
-    plotting.inputs_and_pressures(
-        {f"{c} {xi:.0f} kg": at(c, i) for c in ("PISMC", "IJC") for i, xi in enumerate(PAYLOADS)},
-        out / "fig4_inputs_pressures.png", "Valve inputs and load pressures, 0 and 10 kg",
-        u_max=float(plant.u_max), p_supply=float(plant.actuators.Ps[0]),
-    )  # fmt: skip
-    tv = lambda name, i: float(jnp.sum(runs[name][i].summary.u_total_variation))
-    unit_name = f"unit vector sigma/||sigma|| (TV(U) {tv('PISMC unit-vector', 1):.3g} V)"
-    bl_name = f"boundary layer delta = 2e4 (TV(U) {tv('PISMC', 1):.3g} V)"
-    plotting.inputs_and_pressures(
-        {unit_name: at("PISMC unit-vector", 1), bl_name: at("PISMC", 1)},
-        out / "fig5_chattering.png", "PISMC chattering at 10 kg, same gammas (1e3, 1e5, 1e5)",
-        u_max=float(plant.u_max), p_supply=float(plant.actuators.Ps[0]),
-        styles={unit_name: dict(color="C1", lw=0.4, alpha=0.6), bl_name: dict(color="C0", lw=1.5)},
-    )  # fmt: skip
+    drawn.result()  # (re-raises what drawing raised)
 
     def rms(name, i):
         return np.asarray(runs[name][i].summary.rms_error)
@@ -166,7 +179,7 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None) -> dict:
         runs={name: {f"{xi:.0f}kg": summary(name, i) for i, xi in enumerate(PAYLOADS)} for name in runs},
         ratio_ijc_over_pismc_rms={f"{xi:.0f}kg": _f(rms("IJC", i) / rms("PISMC", i)) for i, xi in enumerate(PAYLOADS)},
         chattering_total_variation_v={
-            f"{xi:.0f}kg": dict(boundary_layer=tv("PISMC", i), unit_vector=tv("PISMC unit-vector", i))
+            f"{xi:.0f}kg": dict(boundary_layer=_tv(runs, "PISMC", i), unit_vector=_tv(runs, "PISMC unit-vector", i))
             for i, xi in enumerate(PAYLOADS)
         },
         bounds=dict(
