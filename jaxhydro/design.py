@@ -122,7 +122,7 @@ def uncertainty_bounds(
     xs = jax.vmap(lambda t: reference.motor_state(t, controller.n_g)[0])(ts)
 
     if signs == "all":
-        sign_sets = [jnp.array(list(itertools.product((-1.0, 1.0), repeat=n)))] * len(payloads)
+        sign_sets = [np.array(list(itertools.product((-1.0, 1.0), repeat=n)))] * len(payloads)
     else:  # sgn(U) of a closed-loop run at each payload, at the same times
         dt = 1e-3
         stride = int(round(t_final / (n_times - 1) / dt))
@@ -132,10 +132,10 @@ def uncertainty_bounds(
         for xi in payloads:  # one compiled rollout serves every payload
             # save_every=1 and slice: the same compiled rollout as a plain simulate call
             res = simulate(plant.with_payload(xi), controller, reference, t_final, dt)
-            sign_sets.append(jnp.sign(res.u[::stride])[:, None, :])  # (T, 1 pattern, N)
+            sign_sets.append(np.sign(np.asarray(res.u)[::stride])[:, None, :])  # (T, 1 pattern, N), on the host
     # every sign set as (T, 2^N, N) (a closed-loop pattern repeated: the extremes are the
     # same), so one compiled _bounds_at serves both kinds of study
-    sign_sets = [jnp.broadcast_to(s, (len(ts), 2**n, n)) for s in sign_sets]
+    sign_sets = [np.broadcast_to(s, (len(ts), 2**n, n)) for s in sign_sets]
     spec = _fast_spec(plant)
     a, b, m = zip(*(_bounds_at(plant.with_payload(xi), controller, xs, s, spec) for xi, s in zip(payloads, sign_sets)))
     a, b, m = jnp.stack(a), jnp.stack(b), jnp.stack(m)
@@ -145,6 +145,7 @@ def uncertainty_bounds(
     )  # fmt: skip
 
 
+@eqx.filter_jit  # one program, not one per operation (eager, each would compile its own)
 def certified_gammas(controller: PISMC, bounds: UncertaintyBounds, paper: bool = False):
     """Lower bounds on (gamma1, gamma2, gamma3) for the hitting condition (34).
 

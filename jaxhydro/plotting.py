@@ -7,6 +7,7 @@ writes it to `path` when one is given, and returns it (a notebook shows it).
 
 from __future__ import annotations
 
+import jax
 import numpy as np
 from matplotlib.figure import Figure
 
@@ -27,6 +28,12 @@ def _margins(fig, left=0.95, right=0.2, bottom=0.5, top=0.4, hspace=0.12, wspace
     w, h = fig.get_size_inches()
     fig.subplots_adjust(left=left / w, right=1 - right / w, bottom=bottom / h, top=1 - top / h, hspace=hspace,
                         wspace=wspace)  # fmt: skip
+
+
+def _on_host(results: dict) -> dict:
+    """The rollout results as NumPy arrays: slicing them per joint is then host work, not
+    an XLA program compiled per slice."""
+    return {name: jax.tree_util.tree_map(np.asarray, r) for name, r in results.items()}
 
 
 def _style(name, styles=None):
@@ -54,6 +61,7 @@ def _per_joint(results: dict, path, title: str, draw, ylabel):
 
 def tracking(results: dict, path, title: str):
     """Joint angles of each named result against the reference, one panel per joint."""
+    results = _on_host(results)
     first = next(iter(results.values()))
 
     def draw(ax, j):
@@ -66,10 +74,11 @@ def tracking(results: dict, path, title: str):
 
 def errors(results: dict, path, title: str):
     """|q - q_ref| of each named result on a log axis, one panel per joint."""
+    results = _on_host(results)
 
     def draw(ax, j):
         for name, r in results.items():
-            e = np.abs(np.asarray(r.q[:, j] - r.q_ref[:, j]))
+            e = np.abs(r.q[:, j] - r.q_ref[:, j])
             ax.semilogy(r.t, np.maximum(e, 1e-12), label=name, lw=1.0, **_style(name))
         ax.set_ylim(1e-9, None)
 
@@ -81,6 +90,7 @@ def inputs_and_pressures(results: dict, path, title: str, u_max=None, p_supply=N
 
     Results are drawn in order (later on top); `styles` maps names to line styles.
     """
+    results = _on_host(results)
     first = next(iter(results.values()))
     n = first.q.shape[-1]
     fig = Figure(figsize=(11, 2.6 * n))
@@ -89,7 +99,7 @@ def inputs_and_pressures(results: dict, path, title: str, u_max=None, p_supply=N
         for name, r in results.items():
             st = {"lw": 0.9, **_style(name, styles)}
             axes[j, 0].plot(r.t, r.u[:, j], label=name, **st)
-            axes[j, 1].plot(r.t, np.asarray(r.load_pressure[:, j]) / 1e6, label=name, **st)
+            axes[j, 1].plot(r.t, r.load_pressure[:, j] / 1e6, label=name, **st)
         axes[j, 0].set_ylabel(f"U{j + 1} (V)")
         axes[j, 1].set_ylabel(f"P_L{j + 1} (MPa)")
         if u_max is not None:

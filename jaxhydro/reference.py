@@ -49,6 +49,11 @@ class CycloidalReference(eqx.Module):
         """(q(0) + q(tau)) / 2, the default nominal configuration q_bar (docs/model.md 4)."""
         return 0.5 * (self.q_start + self.q_goal)
 
+    # Both evaluations are jitted: called eagerly (a design, the initial state, a study's
+    # times), each of their ~25 operations would otherwise compile a program of its own
+    # for each shape of t (`jaxhydro reproduce`: ~50 compilations, ~2 s); under a trace
+    # the jitted call is inlined.
+    @eqx.filter_jit
     def __call__(self, t):
         """(q, q', q'', q''') at time t (s), each (N,): rad, rad/s, rad/s^2, rad/s^3."""
         tau = self.duration
@@ -62,6 +67,7 @@ class CycloidalReference(eqx.Module):
         qddd = jnp.where(moving, delta * (2 * jnp.pi) ** 2 / tau**3 * jnp.cos(s), 0.0)
         return q, qd, qdd, qddd
 
+    @eqx.filter_jit
     def motor_state(self, t, n_g):
         """(Xd (3N,), thm_d''' (N,)): the desired state in motor coordinates thm = q / n_g."""
         q, qd, qdd, qddd = self(t)

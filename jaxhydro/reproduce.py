@@ -128,7 +128,7 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None) -> dict:
 
     # sampled against continuous (boundary layer, adaptive Tsit5)
     cont = _batched(plant, ctrls["PISMC"], ref, PAYLOADS, **CONTINUOUS)
-    gap = [float(jnp.max(jnp.abs(s.q - c.q))) for s, c in zip(runs["PISMC"], cont)]
+    gap = [float(np.max(np.abs(np.asarray(s.q) - np.asarray(c.q)))) for s, c in zip(runs["PISMC"], cont)]
     log(f"  continuous-time check done ({time.perf_counter() - start:.1f} s)")
 
     hitting = {
