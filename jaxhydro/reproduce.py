@@ -19,7 +19,6 @@ import json
 import pathlib
 import time
 
-import jax.numpy as jnp
 import numpy as np
 
 from . import design, metrics, plotting
@@ -57,7 +56,7 @@ def check_gains(gains: dict) -> None:
 
 def _tv(runs, name, i) -> float:
     """TV(U) of run `name` at payload index i, summed over the joints (V)."""
-    return float(jnp.sum(runs[name][i].summary.u_total_variation))
+    return float(np.sum(runs[name][i].summary.u_total_variation))  # on the host: no XLA program
 
 
 def _figures(out, runs, plant):
@@ -212,9 +211,9 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None) -> dict:
         + "  | working: 1e3, 1e5, 1e5")  # fmt: skip
     for i, xi in enumerate(PAYLOADS):
         r = runs["PISMC certified"][i]
-        log(f"  certified run at {xi:.0f} kg: saturated {100 * float(jnp.mean(r.summary.saturated_fraction)):.1f} % "
-            f"of samples, max error {float(jnp.max(r.summary.max_error)):.3g} rad, "
-            f"TV(U) {float(jnp.sum(r.summary.u_total_variation)):.3g} V")  # fmt: skip
+        log(f"  certified run at {xi:.0f} kg: saturated {100 * float(np.mean(r.summary.saturated_fraction)):.1f} % "
+            f"of samples, max error {float(np.max(r.summary.max_error)):.3g} rad, "
+            f"TV(U) {float(np.sum(r.summary.u_total_variation)):.3g} V")  # fmt: skip
     log("sampled vs continuous loop, max |dq|: " + ", ".join(f"{xi:.0f} kg {g:.3g} rad" for xi, g in zip(PAYLOADS, gap)))
     for name, ok in checks.items():
         log(f"  [{'pass' if ok else 'FAIL'}] {name}")
