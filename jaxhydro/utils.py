@@ -68,6 +68,14 @@ def batched_like(tree, inputs):
     return jax.tree_util.tree_map(lambda a: a + zero.astype(jnp.result_type(a)), tree)
 
 
+def staging() -> bool:
+    """Whether the caller is being traced into a program (under `jax.jit`, maybe inside other
+    transformations), not run eagerly under `jax.vmap` or `jax.grad` alone. JAX has no public
+    test for it; where its private one is missing, True."""
+    probe = getattr(jax._src.core, "unsafe_am_i_under_a_jit", None)
+    return True if probe is None else bool(probe())
+
+
 @contextlib.contextmanager
 def gc_paused():
     """Python's cyclic garbage collector off inside the block (as it was after): tracing a

@@ -292,6 +292,27 @@ def test_gc_paused_restores_the_collector_state_even_on_error():
         (gc.enable if was else gc.disable)()
 
 
+def test_staging_tells_a_traced_program_from_eager_transformations():
+    """`utils.staging` (which `simulate` reads to inline its loop into a user's program, or
+    to call its jitted loop under an eager vmap or grad): True under jit, also inside vmap or
+    grad there; False eagerly, also under vmap, grad and jvp alone."""
+    from jaxhydro.utils import staging
+
+    seen = []
+
+    def probe(x):
+        seen.append(staging())
+        return x * 2.0
+
+    x = jnp.ones(3)
+    for f in (jax.jit(probe), jax.jit(jax.vmap(probe)), jax.jit(jax.grad(lambda v: probe(v).sum()))):
+        f(x)
+    assert seen == [True, True, True]
+    seen.clear()
+    probe(x), jax.vmap(probe)(x), jax.grad(lambda v: probe(v).sum())(x), jax.jvp(probe, (x,), (x,))
+    assert seen == [False, False, False, False]
+
+
 def test_batched_like_changes_neither_values_nor_derivatives():
     """`utils.batched_like` adds a zero that depends on the inputs (so that a scan's carry
     starts batched, and with batched tangents, under vmap inside jvp): the tree's values and
