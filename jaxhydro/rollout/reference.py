@@ -129,14 +129,20 @@ def _plant_rhs(plant, spec):
     return lambda x, u: jnp.stack(kern.rhs(tuple(x), tuple(saturate(u, plant.u_max))))
 
 
+def _law_at(t, x, xi, controller, reference):
+    """The continuous loop's controller at time t (`at`), the desired state Xd(t), and the
+    law's (U, info) at state x and integral state xi."""
+    xd, jd = controller.desired(t, reference)
+    now = controller.at(t)
+    return now, xd, now.law(x, xd, jd, xi)
+
+
 @eqx.filter_jit
 def _closed_loop_rhs(t, y, plant, controller, reference, spec):
     """d(x, xi)/dt of the continuous loop, jitted so that diffrax's repeated traces of its
     vector field find it traced (`_plant_rhs_traced_once`)."""
     x, xi = y
-    xd, jd = controller.desired(t, reference)
-    now = controller.at(t)
-    u, _ = now.law(x, xd, jd, xi)
+    now, xd, (u, _) = _law_at(t, x, xi, controller, reference)
     return _plant_rhs(plant, spec)(x, u), now.integrand(x, xd)
 
 
@@ -145,8 +151,7 @@ def _simulate_continuous(plant, controller, reference, x0, max_error, cfg, spec=
     n = plant.n_joints
 
     def control(t, x, xi):
-        xd, jd = controller.desired(t, reference)
-        return controller.at(t).law(x, xd, jd, xi)
+        return _law_at(t, x, xi, controller, reference)[2]
 
     def rhs(t, y, args):
         return _closed_loop_rhs(t, y, plant, controller, reference, spec)

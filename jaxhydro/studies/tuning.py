@@ -64,6 +64,7 @@ from ..utils import compile_concurrently
 from . import batch as batch_lib
 from .batch import SampleRollout
 from .gains import per_knot
+from .worstcase import DEFAULT_GRADIENT_BATCH, _Hashable, _Values, gradient_rollout
 
 
 # --- tunable gains -------------------------------------------------------------------
@@ -371,8 +372,6 @@ def make_objective(plant, gains, reference, uncertainty, t_final=3.0, dt=1e-3, c
     (default: the local devices). `checkpoint`: the reverse-mode scheme of the loop
     (`worstcase.gradient_rollout`; None: chosen by the memory it would keep for `batch`
     samples, the most differentiated at once, `worstcase.use_segments`)."""
-    from .worstcase import _Hashable, _Values, gradient_rollout
-
     ro = gradient_rollout(plant, gains.design(plant, reference), reference, uncertainty, t_final, dt, checkpoint, batch)
     return Objective(ro, reference, plant, _Values(_Hashable(uncertainty), plant), cost if cost is not None else Cost(),
                      float(t_final), jnp.linspace(0.0, t_final, 61),
@@ -522,8 +521,9 @@ _lbfgs_update = jax.jit(_LBFGS.update)
 METHODS = ("adam", "lbfgs")
 
 
-def tune(plant, controller: str, reference, uncertainty, *, method="adam", optimizer=None, steps=200, batch=64,
-         fresh_samples=True, seed=0, t_final=3.0, dt=1e-3, init: dict | None = None, tune_c3=False, schedule=0,
+def tune(plant, controller: str, reference, uncertainty, *, method="adam", optimizer=None, steps=200,
+         batch=DEFAULT_GRADIENT_BATCH, fresh_samples=True, seed=0, t_final=3.0, dt=1e-3, init: dict | None = None,
+         tune_c3=False, schedule=0,
          cost: Cost | None = None, vertices=0, eval_vertices=None, clip=1.0, max_step=0.5, max_backtracks=8, eval_every=10,
          eval_batch=None, check_every=25, jump_factor=5.0, max_rejections=10, checkpoint_every=10, out=None,
          tail=0, resume=False, progress=True, log=print) -> TuneResult:  # fmt: skip
@@ -810,7 +810,7 @@ def verdict(evaluation: dict, start="start") -> dict:
                        unseen={c: ratios(blk, name) for c, blk in evaluation["unseen"].items()}) for name in names}
 
 
-def run(plant, controller, reference, uncertainty, out, *, steps=200, batch=64, holdout=512, seed=0,
+def run(plant, controller, reference, uncertainty, out, *, steps=200, batch=DEFAULT_GRADIENT_BATCH, holdout=512, seed=0,
         learning_rate=0.02, t_final=3.0, dt=1e-3, init=None, resume=False, progress=True, log=print,
         baseline_methods=(), method="adam", **kw) -> dict:  # fmt: skip
     """`tune`, then the start, the tuned gains (and the baselines' at the same budget)

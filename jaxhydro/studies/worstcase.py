@@ -38,7 +38,7 @@ OBJECTIVES = ("max", "rms")  # index 0 and 1 of errors_and_gradients' outputs
 # sample (`python -m benchmarks gradient`: 0.017 / 0.050 / 0.165 GB at 1 / 3 / 10 s, batch 64)
 BYTES_PER_SAMPLE_STEP = 260
 SEGMENTS_FROM_BYTES = 1e9  # reverse passes estimated above this run in sqrt(n) segments
-DEFAULT_GRADIENT_BATCH = 64  # the batch assumed where a caller does not give one (tuning's default)
+DEFAULT_GRADIENT_BATCH = 64  # the batch assumed where a caller does not give one; `tuning.tune`'s default
 
 
 def use_segments(n_steps: int, batch: int | None = None) -> bool:
