@@ -10,24 +10,47 @@ import statistics
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 RESULTS = pathlib.Path(__file__).parent / "results"
 
 
-def machine() -> dict:
-    cpu = platform.processor() or ""
+def matmul_gflops(n: int = 2048, repeats: int = 5) -> float:
+    """The n x n matrix product's rate on the default device (float64 under JAX's x64 mode,
+    as the benchmarks run), GFLOP/s of the median run: the VM's arithmetic, to compare
+    results across VMs."""
+    a = jnp.asarray(np.random.default_rng(0).normal(size=(n, n)))
+    timing, _, _ = time_jax(lambda x: x @ x, a, repeats=repeats)
+    return 2 * n**3 / timing["median_s"] / 1e9
+
+
+def _cpuinfo() -> dict:
+    """'model name', 'cpu family' and 'model' of the first CPU in /proc/cpuinfo (where there is one)."""
+    info = {}
     try:
         for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
+            key, _, value = line.partition(":")
+            key = key.strip()
+            if key in ("model name", "cpu family", "model") and key not in info:
+                info[key] = value.strip()
+            if not line.strip() and info:
                 break
     except OSError:
         pass
+    return info
+
+
+def machine() -> dict:
+    """The machine and software of a result, with the VM's float64 matrix-product rate at
+    the time (`matmul_gflops`, 1,024^2: under a second): the development VMs' speeds differ
+    by 3x and drift within minutes."""
     import jaxlib
 
+    info = _cpuinfo()
     return dict(
-        cpu=cpu,
+        cpu=info.get("model name") or platform.processor() or "",
+        cpu_family_model=f"{info.get('cpu family', '?')}/{info.get('model', '?')}",
         cores=os.cpu_count(),
         jax=jax.__version__,
         jaxlib=jaxlib.__version__,
@@ -37,6 +60,7 @@ def machine() -> dict:
         x64=bool(jax.config.jax_enable_x64),
         python=platform.python_version(),
         date=time.strftime("%Y-%m-%d %H:%M:%S"),
+        matmul_gflops_1024=round(matmul_gflops(1024), 2),
     )
 
 

@@ -227,12 +227,6 @@ def baselines(batches, repeats, budget_s, fresh, log, check_t=0.5, numpy_steps=3
 
 
 # --- roofline ----------------------------------------------------------------
-def matmul_gflops(n=2048, repeats=5):
-    a = jnp.asarray(np.random.default_rng(0).normal(size=(n, n)))
-    timing, _, _ = common.time_jax(lambda x: x @ x, a, repeats=repeats)
-    return 2 * n**3 / timing["median_s"] / 1e9
-
-
 def _flops(fn, *args):
     cost = jax.jit(fn).lower(*args).compile().cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
@@ -269,7 +263,7 @@ def roofline(batch, fresh, log, throughput_res=None):
     per_step = 4 * rhs + other + rk4_axpy
     whole_once = _flops(batch_rollout(plant, ctrl, ref), xs) / batch
     tp = (throughput_res or common.load("throughput")).get("cases", {}).get(f"float64/2dev/{batch}")
-    peak = matmul_gflops()
+    peak = common.matmul_gflops()
     achieved = per_step * tp["sample_steps_per_s"] / 1e9 if tp else float("nan")
     res = dict(
         machine=common.machine(), batch=batch,
