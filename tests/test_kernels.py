@@ -84,7 +84,11 @@ def _recursion(spec):
 
 
 def _closed(spec, fn):
-    return lambda arm, q, qd, qdd: fn(karm.ArmScalars.from_arm(spec, arm, GRAVITY), tuple(q), tuple(qd), tuple(qdd))
+    def terms(arm, q, qd, qdd):
+        p = karm.ArmScalars.from_arm(spec, arm, GRAVITY)
+        return fn.torque_terms(p, tuple(q), tuple(qd), tuple(qdd))
+
+    return terms
 
 
 @pytest.mark.parametrize("name", ARMS)
@@ -106,7 +110,7 @@ def test_shipped_closed_form_equals_reference(rng):
         _assert_dynamics_equal(arm, _closed(spec, fn), rng, samples=3)
     # structural zeros of the default geometry come out exactly: M12 = M13 = 0
     p = karm.ArmScalars.from_arm(spec, jh.default_plant().arm, GRAVITY)
-    m = fn(p, (jnp.asarray(0.3),) * 3, (jnp.asarray(0.1),) * 3, (jnp.asarray(0.2),) * 3)[2]
+    m = fn.torque_terms(p, *((jnp.asarray(v),) * 3 for v in (0.3, 0.1, 0.2)))[2]
     assert m[0][1] == 0 and m[0][2] == 0
 
 

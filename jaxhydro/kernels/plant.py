@@ -1,7 +1,8 @@
 """The integrated plant (16) on scalars: the fast right-hand side.
 
 `PlantKernel.build(plant)` folds everything constant out of the hot loop once
-per rollout: the arm's geometry (static, `ArmSpec`), the actuator
+per rollout: the arm's geometry (static, `ArmSpec`), its closed form's base
+parameters (where it has one, `kernels.symbolic`), the actuator
 coefficients of (4)-(10) premultiplied by Jm (per joint scalars), and the
 valve law's constant factor. `rhs` then costs one Newton-Euler recursion with
 its jvp (T and h of (15)), N folded passes for M, and an unrolled LDL^T solve
@@ -70,15 +71,19 @@ class PlantKernel:
     arm: karm.ArmScalars
     joints: tuple
     u_max: object
+    base: tuple | None  # the closed form's base parameters (`kernels.symbolic`), if it has one
 
     @classmethod
     def build(cls, plant, spec: karm.ArmSpec | None = None) -> "PlantKernel":
         spec = spec or karm.ArmSpec.from_arm(plant.arm, plant.gravity)
+        arm = karm.ArmScalars.from_arm(spec, plant.arm, plant.gravity)
+        closed_form = symbolic.load(spec)
         return cls(
             spec=spec,
-            arm=karm.ArmScalars.from_arm(spec, plant.arm, plant.gravity),
+            arm=arm,
             joints=JointCoefficients.all(plant.actuators),
             u_max=plant.u_max,
+            base=None if closed_form is None else closed_form.parameters(arm),
         )
 
     @property
@@ -110,9 +115,8 @@ class PlantKernel:
         q = tuple(n * a for n, a in zip(ng, thm))
         qd = tuple(n * a for n, a in zip(ng, thm_d))
         qdd = tuple(n * a for n, a in zip(ng, thm_dd))
-        closed_form = symbolic.load(self.spec)
-        if closed_form is not None:  # generated for this geometry (kernels.symbolic)
-            torque, h, m = closed_form(self.arm, q, qd, qdd)
+        if self.base is not None:  # a closed form generated for this geometry (kernels.symbolic)
+            torque, h, m = symbolic.load(self.spec).terms(self.base, q, qd, qdd)
         else:
             torque, h, m = karm.torque_terms(self.spec, self.arm, q, qd, qdd)
         # in reverse mode T, h and M each feed several kernels of the backward pass
