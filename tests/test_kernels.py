@@ -264,9 +264,10 @@ def test_kernel_plant_rhs_equals_reference(name, rng):
 
     @jax.jit
     def fast(plant, x, u):  # the plant traced, its geometry (spec) static
-        kern = PlantKernel.build(plant, spec)
-        f_r, b_r = kern.drift_and_input_matrix(tuple(x), tuple(u))
-        return jnp.stack(kern.rhs(tuple(x), tuple(u))), jnp.stack(kern.terms(tuple(x))[3]), jnp.stack(f_r), jnp.array(b_r)
+        kern, x, u = PlantKernel.build(plant, spec), tuple(x), tuple(u)
+        terms = kern.terms(x)  # once: the 4-joint arm's program compiles in half the time
+        f_r, b_r = kern.drift_and_input_matrix(x, u, terms)
+        return jnp.stack(kern.xdot(x, u, terms)), jnp.stack(terms[3]), jnp.stack(f_r), jnp.array(b_r)
 
     reference = jax.jit(lambda p, x, u: (p.rhs(x, u), p.load_pressure(x)) + p.drift_and_input_matrix(x, u))
     for _ in range(4):
@@ -358,6 +359,40 @@ def test_simulate_batch_equals_vmap_and_shards(plant0):
     np.testing.assert_array_equal(batch.status, ref.status)
     with pytest.raises(TypeError, match="plants must be a batched jaxhydro.Plant"):
         jh.simulate_batch(jh.LinearPlant(*pismc.nominal, n_g=plant0.n_g), pismc, REF)
+
+
+def test_a_large_vmapped_batch_runs_in_tiles_with_the_same_results(plant0, monkeypatch):
+    """Under `jax.vmap` a batch of n tiles (`TILE_PER_DEVICE` samples per device, made 1
+    here) runs one tile after another (a scan of length n over tiles that hold samples i,
+    i + n, ...): every sample's result equals the untiled batch's (smaller batches), on
+    one device and sharded over all of them."""
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    from jaxhydro.rollout import fast
+
+    monkeypatch.setattr(fast, "TILE_PER_DEVICE", 1)
+    pismc, d = jh.PISMC.design(plant0, REF), jax.local_device_count()
+    xs = jnp.linspace(0.0, 10.0, 4 * d)  # 4 tiles; batches of d stay whole (1 tile)
+    run = jax.vmap(lambda xi: jh.simulate(plant0.with_payload(xi), pismc, REF, t_final=0.04, save_every=8))
+
+    def scans(jaxpr):  # the lengths of every scan in the program
+        for e in jaxpr.eqns:
+            if e.primitive.name == "scan":
+                yield e.params["length"]
+            for sub in jax.extend.core.jaxprs_in_params(e.params):
+                yield from scans(sub)
+
+    assert 4 in scans(jax.make_jaxpr(run)(xs).jaxpr) and 4 not in scans(jax.make_jaxpr(run)(xs[:d]).jaxpr)
+    tiled = jax.jit(run)(xs)
+    whole = [jax.jit(run)(xs[k : k + d]) for k in range(0, 4 * d, d)]
+    mesh = Mesh(np.array(jax.devices()), ("batch",))
+    sharded = jax.jit(run)(jax.device_put(xs, NamedSharding(mesh, PartitionSpec("batch"))))
+    for field in ("q", "u", "sigma", "load_pressure", "status", "t_stop"):
+        expected = np.concatenate([getattr(w, field) for w in whole])
+        np.testing.assert_allclose(getattr(tiled, field), expected, rtol=1e-14, atol=0, err_msg=field)
+        np.testing.assert_allclose(getattr(sharded, field), expected, rtol=1e-14, atol=0, err_msg=field)
+    rms = np.concatenate([w.summary.rms_error for w in whole])
+    np.testing.assert_allclose(tiled.summary.rms_error, rms, rtol=1e-14)
 
 
 def test_a_plant_built_inside_jit_keeps_the_fast_kernel_and_its_closed_form():

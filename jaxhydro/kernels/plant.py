@@ -164,10 +164,11 @@ class PlantKernel:
         rows = [r + g * v for r, g, v in zip(self._drift_rows(x, terms), self._valve(terms[3], u), u)]
         return self.join(thm_d, thm_dd, s.spd_solve(self._j_tot(terms[2]), rows))
 
-    def drift_and_input_matrix(self, x, u):
+    def drift_and_input_matrix(self, x, u, terms=None):
         """(f_r, B_r) with motor jerk = f_r(X) + B_r(X, sgn U) U (docs/model.md 3), as
-        tuples: `jaxhydro.Plant.drift_and_input_matrix` on the kernel."""
-        terms = self.terms(x)
+        tuples: `jaxhydro.Plant.drift_and_input_matrix` on the kernel (`terms`: the arm's
+        at x, `terms(x)`, where the caller has them)."""
+        terms = self.terms(x) if terms is None else terms
         drift = s.spd_solve(self._j_tot(terms[2]), self._drift_rows(x, terms))
         return tuple(drift), self._input_matrices(x, terms, (u,))[0]
 

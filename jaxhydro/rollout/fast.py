@@ -12,6 +12,8 @@ hold, RK4 over the period), written for XLA on a CPU:
   sample is that of the first stage (which reuses the arm's terms of the sample's
   checks, or, where the rollout is differentiated, runs in the stage loop with the
   other three: `simulate_fast`);
+* under `jax.vmap`, a batch of several thousand samples per device runs in tiles, one
+  after another (`_in_tiles`), so that each period's buffers stay in the caches;
 * RK4 is written out (no solver loop), so forward-mode autodiff works through
   a rollout, and `checkpoint=True` splits each run of steps into about sqrt(n)
   rematerialised segments: reverse-mode memory grows like sqrt(horizon).
@@ -25,6 +27,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax.ad_checkpoint import checkpoint_name
+from jax.custom_batching import custom_vmap
+from jax.extend.core import jaxpr_as_fun
 
 from ..kernels.plant import PlantKernel
 from ..kernels.scalar import materialize, materialize_in_gradient
@@ -175,7 +179,46 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
 
 @eqx.filter_custom_jvp
 def _dispatch(plant, controller, reference, x0, max_error, *, cfg, spec):
-    return _rollout(plant, controller, reference, x0, max_error, cfg=cfg, spec=spec, one_loop=False)
+    run = lambda *args: _rollout(*args, cfg=cfg, spec=spec, one_loop=False)
+    return _in_tiles(run, (plant, controller, reference, x0, max_error))
+
+
+TILE_PER_DEVICE = 2048  # samples per device beyond which a vmapped rollout runs in tiles
+
+
+def _in_tiles(fn, args):
+    """fn(*args), which under `jax.vmap` runs its batch in tiles of about
+    `TILE_PER_DEVICE` samples per local device, one tile after another (`lax.map`), when
+    the batch is a multiple of such tiles: each period's (B,) buffers then stay in the
+    CPU's caches (one device, batch 2,048 / 4,096 / 8,192: 712 / 603 / 563 trajectories/s
+    untiled). Tile i holds the samples i, i + n, i + 2n, ... (n tiles), so that a batch
+    sharded in contiguous blocks over the devices is tiled without moving data. The
+    rollout is traced once (`jax.make_jaxpr`); `jax.custom_batching.custom_vmap` sees the
+    batch size. Only the primal of `_dispatch` is tiled: differentiation takes its
+    custom JVP, which never reaches here."""
+    dynamic, static = eqx.partition(args, eqx.is_array)
+    closed, out_shape = jax.make_jaxpr(lambda d: fn(*eqx.combine(d, static)), return_shape=True)(dynamic)
+    call, out_tree = jaxpr_as_fun(closed), jax.tree_util.tree_structure(out_shape)
+    run = lambda d: jax.tree_util.tree_unflatten(out_tree, call(*jax.tree_util.tree_leaves(d)))
+    tiled = custom_vmap(run)
+
+    @tiled.def_vmap
+    def rule(size, in_batched, d):
+        (in_batched,) = in_batched  # one per argument of `run`
+        devices = jax.local_device_count()
+        n = size // (TILE_PER_DEVICE * devices)
+        vrun = jax.vmap(run, in_axes=(_map(lambda b: 0 if b else None, in_batched),))
+        if n < 2 or size % (n * devices):
+            out = vrun(d)
+        else:
+            split = lambda a: a.reshape(size // n, n, *a.shape[1:]).swapaxes(0, 1)  # [i, j] = b = j n + i
+            tiles = _map(lambda a, b: split(a) if b else None, d, in_batched)
+            fixed = _map(lambda a, b: None if b else a, d, in_batched)
+            out = jax.lax.map(lambda tile: vrun(eqx.combine(tile, fixed)), tiles)
+            out = _map(lambda a: a.swapaxes(0, 1).reshape(size, *a.shape[2:]), out)
+        return out, _map(lambda _: True, out)
+
+    return tiled(dynamic)
 
 
 @_dispatch.def_jvp
