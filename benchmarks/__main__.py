@@ -28,7 +28,7 @@ def parse(argv):
     p = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.split("\n")[0])
     p.add_argument("names", nargs="*", help=f"benchmarks to run, from {', '.join(NAMES)} (default: all)")
     p.add_argument("--batches", default="1,1024,4096,16384", help="throughput batch sizes (default: %(default)s)")
-    p.add_argument("--devices", default="1,all", help="device counts to shard the throughput batch over; 'all' = every host device (default: %(default)s)")
+    p.add_argument("--devices", default="1,all", help="device counts to shard the throughput and gradient batches over; 'all' = every host device (default: %(default)s)")
     p.add_argument("--breakdown-batch", type=int, default=1024, help="batch of the per-component timing (default: %(default)s)")
     p.add_argument("--baseline-batches", default="16,256", help="NumPy baseline batch sizes (default: %(default)s)")
     p.add_argument("--horizons", default="1,3,10", help="gradient horizons in s (default: %(default)s)")
@@ -102,7 +102,7 @@ def main(argv=None) -> int:
         elif name == "roofline":
             results[name] = suite.roofline(args.roofline_batch, args.fresh, log, results.get("throughput"))
         elif name == "gradient":
-            results[name] = suite.gradient(args.horizons, args.grad_batch, args.repeats, args.budget, args.fresh, log)
+            results[name] = suite.gradient(args.horizons, args.grad_batch, args.repeats, args.budget, args.fresh, log, devices)
         elif name == "thunks":
             results[name] = suite.thunks(args.grad_batch, args.horizons[0], args.repeats, args.budget, log)
         elif name == "tuning_step":

@@ -37,7 +37,7 @@ def table() -> str:
         for k, c in gr["cases"].items():
             extra = c.get("skipped") or (f"grad {c['gradient']['median_s']:.2f} s, forward {c['forward']['median_s']:.2f} s, ratio {c['ratio']:.2f}"
                                             + (f" (of minima {c['ratio_of_minima']:.2f})" if "ratio_of_minima" in c else ""))
-            lines.append(f"  {k:<18} peak {c['peak_memory_gb_xla']:.2f} GB   {extra}")
+            lines.append(f"  {k:<20} peak {c['peak_memory_gb_xla']:.2f} GB   {extra}")
     ts = common.load("tuning_step")
     for k, c in ts.get("cases", {}).items():
         lines += ["", f"one step of jaxhydro tune ({k}, {c['devices']} devices), value+grad / forward:"]

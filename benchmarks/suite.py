@@ -298,45 +298,50 @@ def gains_cost(horizon, checkpoint):
     return cost
 
 
-def gradient(horizons, batch, repeats, budget_s, fresh, log, max_temp_gb=12.0):
+def gradient(horizons, batch, repeats, budget_s, fresh, log, devices=(1,), max_temp_gb=12.0):
     """d(mean RMS error of a batch)/d(poles, log gammas, log delta) through design and
-    rollout, against the forward pass of the same batch; peak memory from XLA."""
+    rollout, against the forward pass of the same batch; peak memory from XLA. The batch
+    on one device (cases "<horizon>s/<scheme>") and split over d devices as the throughput
+    benchmark places it ("<horizon>s/<scheme>/<d>dev", each device's share of the
+    batch rolled out by one program: `jax.jit` partitions it)."""
     name = "gradient"
     res = {} if fresh else common.load(name)
     res["machine"] = common.machine()
     res.setdefault("cases", {})
-    xs, theta0 = payloads(batch), THETA0
+    theta0 = THETA0
 
-    for horizon in horizons:
-        for ckpt in (True, False):
-            key = f"{horizon:g}s/{'checkpoint' if ckpt else 'plain'}"
-            if key in res["cases"]:
-                log(f"  gradient {key}: done before, kept")
-                continue
-            cost = gains_cost(horizon, ckpt)
-            grad_fn = jax.grad(cost)
+    for horizon, d, ckpt in ((h, d, c) for h in horizons for d in devices for c in (True, False)):
+        if batch % d:
+            continue
+        xs = sharded(payloads(batch), d) if d > 1 else payloads(batch)
+        key = f"{horizon:g}s/{'checkpoint' if ckpt else 'plain'}" + (f"/{d}dev" if d > 1 else "")
+        if key in res["cases"]:
+            log(f"  gradient {key}: done before, kept")
+            continue
+        cost = gains_cost(horizon, ckpt)
+        grad_fn = jax.grad(cost)
+        t0 = time.perf_counter()
+        compiled = jax.jit(grad_fn).lower(theta0, xs).compile()
+        grad_compile = time.perf_counter() - t0
+        mem = compiled.memory_analysis()
+        temp_gb = (mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes) / 1e9
+        case = dict(horizon_s=horizon, checkpoint=ckpt, batch=batch, devices=d, peak_memory_gb_xla=temp_gb,
+                    gradient_compile_s=grad_compile)  # fmt: skip
+        if temp_gb > max_temp_gb:
+            case["skipped"] = f"needs {temp_gb:.1f} GB > {max_temp_gb} GB allowed here"
+        else:
             t0 = time.perf_counter()
-            compiled = jax.jit(grad_fn).lower(theta0, xs).compile()
-            grad_compile = time.perf_counter() - t0
-            mem = compiled.memory_analysis()
-            temp_gb = (mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes) / 1e9
-            case = dict(horizon_s=horizon, checkpoint=ckpt, batch=batch, peak_memory_gb_xla=temp_gb,
-                        gradient_compile_s=grad_compile)  # fmt: skip
-            if temp_gb > max_temp_gb:
-                case["skipped"] = f"needs {temp_gb:.1f} GB > {max_temp_gb} GB allowed here"
-            else:
-                t0 = time.perf_counter()
-                forward = jax.jit(cost).lower(theta0, xs).compile()
-                f_compile = time.perf_counter() - t0
-                t = common.time_interleaved(dict(gradient=compiled, forward=forward), theta0, xs,
-                                            repeats=repeats, budget_s=budget_s)  # fmt: skip
-                g_t, f_t = t["gradient"], dict(compile_s=f_compile, **t["forward"])
-                case.update(gradient=g_t, forward=f_t, ratio=g_t["median_s"] / f_t["median_s"],
-                            ratio_of_minima=g_t["min_s"] / f_t["min_s"])  # fmt: skip
-            res["cases"][key] = case
-            common.save(name, res)
-            msg = case.get("skipped") or f"grad/forward {case['ratio']:.2f} (of minima {case['ratio_of_minima']:.2f})"
-            log(f"  gradient {key}: {msg}, peak memory {temp_gb:.3f} GB, gradient compile {grad_compile:.1f} s")
+            forward = jax.jit(cost).lower(theta0, xs).compile()
+            f_compile = time.perf_counter() - t0
+            t = common.time_interleaved(dict(gradient=compiled, forward=forward), theta0, xs,
+                                        repeats=repeats, budget_s=budget_s)  # fmt: skip
+            g_t, f_t = t["gradient"], dict(compile_s=f_compile, **t["forward"])
+            case.update(gradient=g_t, forward=f_t, ratio=g_t["median_s"] / f_t["median_s"],
+                        ratio_of_minima=g_t["min_s"] / f_t["min_s"])  # fmt: skip
+        res["cases"][key] = case
+        common.save(name, res)
+        msg = case.get("skipped") or f"grad/forward {case['ratio']:.2f} (of minima {case['ratio_of_minima']:.2f})"
+        log(f"  gradient {key}: {msg}, peak memory {temp_gb:.3f} GB, gradient compile {grad_compile:.1f} s")
     return res
 
 

@@ -144,8 +144,9 @@ def _matvec_jvp(primals, tangents):
     """Under differentiation, m @ v as broadcast products of m's rows and the whole v:
     jax's scan hoists a loop-invariant slice out of the loop as a buffer (and XLA kernel)
     of its own, so the k n scalars m[i, j] of the elementwise form would each be one;
-    here k rows are, the tangent keeps m and v whole, and under vmap the cotangent of a
-    shared m is one (k, n) reduction over the batch per step, not k n scalar ones. The
+    here k rows are, and the tangent keeps m and v whole (under vmap, with the tangents
+    batched, `rollout.fast._batched_tangents`, each sample's cotangent of a shared m is one
+    (k, n) accumulation per step, summed over the batch after the loop). The
     gradient benchmark's program (1 s, batch 64): 1,005 -> 797 fusions, gradient /
     forward 7.3-8.1x -> 6.3-7.0x; the tuning cost's gradient (test-suite flags) traces in
     5.6-6.0 s (6.1-6.3) and compiles in 6.9-7.2 s (7.8-7.9; paired runs). The forward

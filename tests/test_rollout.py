@@ -174,6 +174,34 @@ def test_gradient_matches_central_differences(plant10):
     np.testing.assert_allclose(directional, jnp.sum(gp * vp) + gg @ vgam, rtol=1e-8)
 
 
+def test_shared_gains_cotangents_are_summed_over_the_batch_after_the_loop(plant0, pismc):
+    """Reverse mode through a vmapped rollout of gains shared by the batch: each sample's
+    cotangent of the gains is accumulated in the time loop and the batch's sum is taken after
+    it (`rollout.fast._batched_tangents`), so no backward loop sums over the batch; per step,
+    with the batch split over devices, that sum was an all-reduce per step (the 3 s gradient
+    benchmark sharded over 2 CPU devices: 1.12 s, against 0.07 s)."""
+    dce = pytest.importorskip("jax._src.interpreters.partial_eval").dce_jaxpr  # what XLA keeps
+    batch = 7  # no other axis of the program has 7 entries
+    xs = jnp.linspace(0.0, 10.0, batch)
+
+    def cost(ctrl, checkpoint):
+        run = lambda xi: jh.simulate(plant0.with_payload(xi), ctrl, REF, 0.02, checkpoint=checkpoint)
+        return jnp.sum(jax.vmap(run)(xs).summary.rms_error)
+
+    def batch_sums(jaxpr, backward=False):  # the reduce_sums over the batch in reverse scans
+        for e in jaxpr.eqns:
+            if backward and e.primitive.name == "reduce_sum":
+                yield from (a for a in e.params["axes"] if e.invars[0].aval.shape[a] == batch)
+            inner = backward or (e.primitive.name == "scan" and e.params["reverse"])
+            for sub in jax.extend.core.jaxprs_in_params(e.params):
+                yield from batch_sums(sub, inner)
+
+    for checkpoint in (False, True):
+        jaxpr = jax.make_jaxpr(eqx.filter_grad(lambda c: cost(c, checkpoint)))(pismc).jaxpr
+        sums = list(batch_sums(dce(jaxpr, [True] * len(jaxpr.outvars))[0]))
+        assert not sums, f"checkpoint={checkpoint}: {len(sums)} sums over the batch in the backward loops"
+
+
 def test_failed_runs_stop_and_say_why(pismc):
     # pressure beyond supply: a low supply cannot hold the 10 kg arm up
     weak = jh.default_plant(payload=10.0, Ps=3e6)

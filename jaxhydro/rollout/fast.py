@@ -223,7 +223,23 @@ def _in_tiles(fn, args):
 
 @_dispatch.def_jvp
 def _dispatch_jvp(primals, tangents, *, cfg, spec):
+    tangents = _batched_tangents(primals, tangents)
     return eqx.filter_jvp(lambda *a: _rollout(*a, cfg=cfg, spec=spec, one_loop=True), primals, tangents)
+
+
+def _batched_tangents(primals, tangents):
+    """The tangents, batched under `jax.vmap` wherever any primal is (times a batched one).
+
+    Gains shared by a batch of plants have unbatched tangents, and reverse mode then sums
+    their cotangents over the batch in every step of the backward loop: with the batch split
+    over devices, one cross-device all-reduce per step. Batched, each sample's cotangent is
+    accumulated in the loop elementwise, and the batch's sum is taken once, after it (the
+    transpose of this product). The 3 s gradient benchmark's cost, batch 64 over 2 CPU
+    devices (Zen 5 VM, twenty-fourth session): 1.12 s -> 0.073 s; on one device as fast
+    as before (same process, alternating)."""
+    one = batched_like(jnp.ones(()), primals)
+    scale = lambda t: t * one.astype(t.dtype) if jnp.issubdtype(jnp.result_type(t), jnp.inexact) else t
+    return _map(scale, tangents)
 
 
 def _rollout(plant, controller, reference, x0, max_error, *, cfg, spec, one_loop) -> SimResult:
