@@ -311,13 +311,11 @@ def gradient(horizons, batch, repeats, budget_s, fresh, log, devices=(1,), max_t
     theta0 = THETA0
 
     for horizon, d, ckpt in ((h, d, c) for h in horizons for d in devices for c in (True, False)):
-        if batch % d:
+        key = f"{horizon:g}s/{'checkpoint' if ckpt else 'plain'}" + (f"/{d}dev" if d > 1 else "")
+        if batch % d or key in res["cases"]:
+            log(f"  gradient {key}: done before, kept" if key in res["cases"] else f"  gradient {key}: batch {batch} does not split")
             continue
         xs = sharded(payloads(batch), d) if d > 1 else payloads(batch)
-        key = f"{horizon:g}s/{'checkpoint' if ckpt else 'plain'}" + (f"/{d}dev" if d > 1 else "")
-        if key in res["cases"]:
-            log(f"  gradient {key}: done before, kept")
-            continue
         cost = gains_cost(horizon, ckpt)
         grad_fn = jax.grad(cost)
         t0 = time.perf_counter()
