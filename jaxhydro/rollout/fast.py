@@ -236,7 +236,8 @@ def _batched_tangents(primals, tangents):
     accumulated in the loop elementwise, and the batch's sum is taken once, after it (the
     transpose of this product). The 3 s gradient benchmark's cost, batch 64 over 2 CPU
     devices (Zen 5 VM, twenty-fourth session): 1.12 s -> 0.073 s; on one device as fast
-    as before (same process, alternating)."""
+    as before (same process, alternating); a tuning step, whose `shard_map` had kept the
+    sums local, 4-7 % slower (per-sample accumulators instead of a sum per step)."""
     one = batched_like(jnp.ones(()), primals)
     scale = lambda t: t * one.astype(t.dtype) if jnp.issubdtype(jnp.result_type(t), jnp.inexact) else t
     return _map(scale, tangents)
