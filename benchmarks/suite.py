@@ -300,7 +300,8 @@ def gains_cost(horizon, checkpoint):
 
 def gradient(horizons, batch, repeats, budget_s, fresh, log, devices=(1,), max_temp_gb=12.0):
     """d(mean RMS error of a batch)/d(poles, log gammas, log delta) through design and
-    rollout, against the forward pass of the same batch; peak memory from XLA. The batch
+    rollout, against the forward pass of the same batch; peak memory from XLA; the
+    gradient's compile time in all and as its trace, lowering and XLA compile. The batch
     on one device (cases "<horizon>s/<scheme>") and split over d devices as the throughput
     benchmark places it ("<horizon>s/<scheme>/<d>dev", each device's share of the
     batch rolled out by one program: `jax.jit` partitions it)."""
@@ -318,13 +319,19 @@ def gradient(horizons, batch, repeats, budget_s, fresh, log, devices=(1,), max_t
         xs = sharded(payloads(batch), d) if d > 1 else payloads(batch)
         cost = gains_cost(horizon, ckpt)
         grad_fn = jax.grad(cost)
-        t0 = time.perf_counter()
-        compiled = jax.jit(grad_fn).lower(theta0, xs).compile()
-        grad_compile = time.perf_counter() - t0
+        t0 = time.perf_counter()  # the gradient's trace, lowering and XLA compile, timed apart
+        traced = jax.jit(grad_fn).trace(theta0, xs)
+        t1 = time.perf_counter()
+        lowered = traced.lower()
+        t2 = time.perf_counter()
+        compiled = lowered.compile()
+        t3 = time.perf_counter()
+        grad_compile = t3 - t0
         mem = compiled.memory_analysis()
         temp_gb = (mem.temp_size_in_bytes + mem.argument_size_in_bytes + mem.output_size_in_bytes) / 1e9
         case = dict(horizon_s=horizon, checkpoint=ckpt, batch=batch, devices=d, peak_memory_gb_xla=temp_gb,
-                    gradient_compile_s=grad_compile)  # fmt: skip
+                    gradient_compile_s=grad_compile, gradient_trace_s=t1 - t0, gradient_lower_s=t2 - t1,
+                    gradient_xla_s=t3 - t2)  # fmt: skip
         if temp_gb > max_temp_gb:
             case["skipped"] = f"needs {temp_gb:.1f} GB > {max_temp_gb} GB allowed here"
         else:
@@ -339,7 +346,8 @@ def gradient(horizons, batch, repeats, budget_s, fresh, log, devices=(1,), max_t
         res["cases"][key] = case
         common.save(name, res)
         msg = case.get("skipped") or f"grad/forward {case['ratio']:.2f} (of minima {case['ratio_of_minima']:.2f})"
-        log(f"  gradient {key}: {msg}, peak memory {temp_gb:.3f} GB, gradient compile {grad_compile:.1f} s")
+        log(f"  gradient {key}: {msg}, peak memory {temp_gb:.3f} GB, gradient compile {grad_compile:.1f} s (trace "
+            f"{case['gradient_trace_s']:.1f}, lowering {case['gradient_lower_s']:.1f}, XLA {case['gradient_xla_s']:.1f})")
     return res
 
 
