@@ -100,6 +100,7 @@ def breakdown(batch, log, periods=200):
     """Time per sample of each part of one control period at `batch` (float64), each
     part looped `periods` times in a scan under vmap, as in the rollout."""
     from jaxhydro.kernels.plant import PlantKernel
+    from jaxhydro.rollout.fast import rk4_period
 
     plant, ctrl, ref = setup()
     xs = payloads(batch)
@@ -137,13 +138,20 @@ def breakdown(batch, log, periods=200):
         u, _, _ = ctrl.step_desired(state, k * DT, jnp.stack(x), xd_tab[k], jd_tab[k])
         return tuple(a + 1e-12 * u[i % 3] for i, a in enumerate(x))
 
+    h = jnp.asarray(DT)
+
+    def control_period(kern, x, k):  # the controller, then RK4 over the period (four stages in one loop)
+        u, _, _ = ctrl.step_desired(state, k * DT, jnp.stack(x), xd_tab[k], jd_tab[k])
+        return rk4_period(kern, x, tuple(u[i] for i in range(3)), h)[0]
+
     def reference_table(xi):  # once per rollout: the whole horizon
         return jax.vmap(lambda t: ctrl.desired(t, ref))(ts)
 
     res = dict(machine=common.machine(), batch=batch, dtype="float64", parts_us_per_sample={},
                vjp_over_forward={})  # fmt: skip
     for part, body in (("rhs (one RK4 stage)", rhs), ("arm terms T, h, M, P_L", arm_terms),
-                       ("controller step (PISMC)", controller)):  # fmt: skip
+                       ("controller step (PISMC)", controller),
+                       ("control period (PISMC + RK4, as differentiated)", control_period)):  # fmt: skip
         t = common.time_interleaved(dict(forward=jax.jit(looped(body)), vjp=jax.jit(looped(with_vjp(body)))), xs,
                                     repeats=3)  # fmt: skip
         res["parts_us_per_sample"][part] = t["forward"]["median_s"] / periods / batch * 1e6
