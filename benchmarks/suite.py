@@ -134,28 +134,30 @@ def breakdown(batch, log, periods=200):
     state = ctrl.init(0.0, x0, ref)
     xd_tab, jd_tab = jax.vmap(lambda t: ctrl.desired(t, ref))(ts)
 
+    def control(x, k):  # PISMC's input at sample k, a tuple per joint
+        u = ctrl.step_desired(state, k * DT, jnp.stack(x), xd_tab[k], jd_tab[k])[0]
+        return tuple(u[i] for i in range(len(u)))
+
     def controller(kern, x, k):
-        u, _, _ = ctrl.step_desired(state, k * DT, jnp.stack(x), xd_tab[k], jd_tab[k])
+        u = control(x, k)
         return tuple(a + 1e-12 * u[i % 3] for i, a in enumerate(x))
 
-    h = jnp.asarray(DT)
-
     def control_period(kern, x, k):  # the controller, then RK4 over the period (four stages in one loop)
-        u, _, _ = ctrl.step_desired(state, k * DT, jnp.stack(x), xd_tab[k], jd_tab[k])
-        return rk4_period(kern, x, tuple(u[i] for i in range(3)), h)[0]
+        return rk4_period(kern, x, control(x, k), jnp.asarray(DT))[0]
 
     def reference_table(xi):  # once per rollout: the whole horizon
         return jax.vmap(lambda t: ctrl.desired(t, ref))(ts)
 
     res = dict(machine=common.machine(), batch=batch, dtype="float64", parts_us_per_sample={},
-               vjp_over_forward={})  # fmt: skip
+               vjp_over_forward={}, vjp_over_forward_of_minima={})  # fmt: skip
     for part, body in (("rhs (one RK4 stage)", rhs), ("arm terms T, h, M, P_L", arm_terms),
                        ("controller step (PISMC)", controller),
                        ("control period (PISMC + RK4, as differentiated)", control_period)):  # fmt: skip
         t = common.time_interleaved(dict(forward=jax.jit(looped(body)), vjp=jax.jit(looped(with_vjp(body)))), xs,
-                                    repeats=3)  # fmt: skip
+                                    repeats=7)  # fmt: skip
         res["parts_us_per_sample"][part] = t["forward"]["median_s"] / periods / batch * 1e6
         res["vjp_over_forward"][part] = t["vjp"]["median_s"] / t["forward"]["median_s"]
+        res["vjp_over_forward_of_minima"][part] = t["vjp"]["min_s"] / t["forward"]["min_s"]
     timing, _, _ = common.time_jax(reference_table, xs[:1], repeats=3)
     res["parts_us_per_sample"]["reference table (per rollout, per period)"] = timing["median_s"] / N_STEPS * 1e6
     tp = common.load("throughput").get("cases", {}).get(f"float64/1dev/{batch}")
@@ -164,7 +166,8 @@ def breakdown(batch, log, periods=200):
     common.save("breakdown", res)
     for part, us in res["parts_us_per_sample"].items():
         vjp = res["vjp_over_forward"].get(part)
-        log(f"  {part}: {us:.3f} us per sample" + (f"; with its VJP {vjp:.1f}x" if vjp else ""))
+        vjp_min = res["vjp_over_forward_of_minima"].get(part)
+        log(f"  {part}: {us:.3f} us per sample" + (f"; with its VJP {vjp:.1f}x (of minima {vjp_min:.1f}x)" if vjp else ""))
     return res
 
 
