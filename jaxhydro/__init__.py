@@ -16,7 +16,10 @@ if _os.environ.get("JAXHYDRO_X64", "1") != "0":
 from ._version import __version__
 from .actuator import Actuators
 from .arm import Arm, anthropomorphic_arm
+from .controller import AbstractController, ControlInfo, ControllerState
+from .ijc import IJC
 from .nominal import nominal_model
+from .pismc import PISMC
 from .plant import (
     AbstractPlant,
     LinearPlant,
@@ -28,15 +31,12 @@ from .plant import (
     mass_matrix,
     plant_rhs,
 )
-from .utils import astype
 from .reference import CycloidalReference
-from .switching import AbstractSwitching, BoundaryLayer, Tanh, UnitVector
-from .controller import AbstractController, ControlInfo, ControllerState
-from .pismc import PISMC
-from .ijc import IJC
-from .schedule import Scheduled
 from .rollout import RK4, SimResult, Status, Summary, compile_ahead, simulate, simulate_batch
+from .schedule import Scheduled
 from .studies import LogNormal, MonteCarloResult, Normal, Uncertainty, Uniform, monte_carlo
+from .switching import AbstractSwitching, BoundaryLayer, Tanh, UnitVector
+from .utils import astype
 
 __all__ = [
     "__version__",

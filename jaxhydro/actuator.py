@@ -22,7 +22,6 @@ from jaxtyping import Array, Float
 from . import _checks
 from .utils import as_float
 
-
 # name: (unit, lower bound, lower bound open?, upper bound)
 ACTUATOR_SYMBOLS = {
     "beta_e": ("Pa", 0.0, True, None),
@@ -82,7 +81,7 @@ class Actuators(eqx.Module):
             _checks.check_range(name, value, lo=lo, lo_open=lo_open, hi=hi, unit=unit)
 
     @classmethod
-    def uniform(cls, n_joints: int, **symbols) -> "Actuators":
+    def uniform(cls, n_joints: int, **symbols) -> Actuators:
         """N actuators; each symbol a scalar (all joints) or an (N,) array.
 
         Symbols left out take docs/model.md's defaults.

@@ -33,7 +33,8 @@ def _montecarlo(args) -> int:
         jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     from . import CycloidalReference, default_plant
     from .reproduce import PAPER_MOTION
-    from .studies import gains as gains_lib, robustness
+    from .studies import gains as gains_lib
+    from .studies import robustness
     from .studies.uncertainty import Uncertainty
 
     try:
@@ -69,7 +70,8 @@ def _montecarlo(args) -> int:
 def _tune(args) -> int:
     from . import CycloidalReference, default_plant
     from .reproduce import PAPER_MOTION
-    from .studies import gains as gains_lib, tuning
+    from .studies import gains as gains_lib
+    from .studies import tuning
     from .studies.uncertainty import Uncertainty
 
     try:

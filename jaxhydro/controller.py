@@ -62,7 +62,7 @@ class AbstractController(eqx.Module):
     def integrand(self, x, xd) -> Float[Array, " k"]:
         return jnp.zeros(0, dtype=x.dtype)
 
-    def at(self, t) -> "AbstractController":
+    def at(self, t) -> AbstractController:
         """The controller in force at time t (s): itself, unless its gains vary with time."""
         return self
 

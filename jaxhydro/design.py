@@ -26,8 +26,8 @@ from .kernels.arm import ArmSpec, UnsupportedArm
 from .kernels.plant import PlantKernel
 from .pismc import PISMC
 from .plant import Plant
-from .switching import safe_norm
 from .rollout import SimResult, simulate
+from .switching import safe_norm
 
 
 class UncertaintyBounds(eqx.Module):

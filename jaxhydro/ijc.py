@@ -13,7 +13,14 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from . import _checks
-from .controller import AbstractController, ControlInfo, feedforward, matvec, place_poles, validate_poles
+from .controller import (
+    AbstractController,
+    ControlInfo,
+    feedforward,
+    matvec,
+    place_poles,
+    validate_poles,
+)
 from .nominal import nominal_input_rows
 
 DEFAULT_POLES = (-70.0, -87.5, -105.0)  # rad/s, every joint (docs/model.md 6)
@@ -30,7 +37,7 @@ class IJC(AbstractController):
     @classmethod
     def design(
         cls, plant, reference, poles=DEFAULT_POLES, q_bar=None, payload_bar=0.0, leakage_damping=False
-    ) -> "IJC":
+    ) -> IJC:
         """Design each joint's servo at q_bar (default mid-motion), payload_bar kg
         (leakage_damping: as in `PISMC.design`)."""
         n = plant.n_joints

@@ -23,7 +23,7 @@ def records(result: SimResult, controller: str, payload_kg: float) -> list[dict]
             u_total_variation=float(s.u_total_variation[j]),
             peak_load_pressure_pa=float(s.peak_load_pressure[j]),
             saturated_fraction=float(s.saturated_fraction[j]),
-            status=Status.name(result.status),
+            status=Status.describe(result.status),
         )
         for j in range(n)
     ]

@@ -21,7 +21,8 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from . import _checks, arm as arm_lib
+from . import _checks
+from . import arm as arm_lib
 from .plant import Plant, spd_solve
 
 

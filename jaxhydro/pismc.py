@@ -17,7 +17,14 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import _checks
-from .controller import AbstractController, ControlInfo, feedforward, matvec, place_poles, validate_poles
+from .controller import (
+    AbstractController,
+    ControlInfo,
+    feedforward,
+    matvec,
+    place_poles,
+    validate_poles,
+)
 from .nominal import chain, nominal_input_rows
 from .switching import AbstractSwitching, make_switching, safe_norm
 
@@ -60,7 +67,7 @@ class PISMC(AbstractController):
         payload_bar=0.0,
         c3=None,
         leakage_damping=False,
-    ) -> "PISMC":
+    ) -> PISMC:
         """Design on the nominal model at q_bar (default: mid-motion), payload_bar kg.
 
         poles: (N, 3) or (3,) rad/s, Re < 0. gammas: three positive gains.

@@ -24,7 +24,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from . import _checks, arm as arm_lib
+from . import _checks
+from . import arm as arm_lib
 from .actuator import ACTUATOR_SYMBOLS, Actuators
 from .arm import GRAVITY, Arm, anthropomorphic_arm
 from .utils import as_float, is_host_value
@@ -134,7 +135,7 @@ class Plant(AbstractPlant):
     def input_limit(self):
         return self.u_max
 
-    def with_payload(self, payload) -> "Plant":
+    def with_payload(self, payload) -> Plant:
         """The same plant carrying `payload` kg (>= 0) at the tool."""
         _checks.check_nonnegative("payload", payload, "kg")
         return eqx.tree_at(

@@ -146,7 +146,7 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None) -> dict:
 
     def summary(name, i):
         r = runs[name][i]
-        return dict(status=Status.name(r.status), rms_error_rad=_f(r.summary.rms_error),
+        return dict(status=Status.describe(r.status), rms_error_rad=_f(r.summary.rms_error),
                     max_error_rad=_f(r.summary.max_error), saturated_fraction=_f(r.summary.saturated_fraction),
                     u_total_variation=_f(r.summary.u_total_variation),
                     peak_load_pressure_pa=_f(r.summary.peak_load_pressure))  # fmt: skip

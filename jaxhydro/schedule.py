@@ -56,7 +56,7 @@ class Scheduled(AbstractController):
         self.knots, self.designs, self.n_g = knots, designs, designs.n_g[0]
 
     @classmethod
-    def stack(cls, knots, controllers) -> "Scheduled":
+    def stack(cls, knots, controllers) -> Scheduled:
         """The schedule of a list of controllers of one kind, one per knot."""
         if len(controllers) != len(knots):
             raise ValueError(f"one controller per knot: {len(knots)} knots, {len(controllers)} controllers")

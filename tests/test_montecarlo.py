@@ -16,7 +16,16 @@ import pytest
 
 import jaxhydro as jh
 from jaxhydro.reproduce import PAPER_MOTION
-from jaxhydro.studies import Normal, Uncertainty, Uniform, gains, monte_carlo, montecarlo, robustness, worstcase
+from jaxhydro.studies import (
+    Normal,
+    Uncertainty,
+    Uniform,
+    gains,
+    monte_carlo,
+    montecarlo,
+    robustness,
+    worstcase,
+)
 
 T_SHORT = 0.2
 REF = jh.CycloidalReference(**PAPER_MOTION)

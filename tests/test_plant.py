@@ -95,7 +95,7 @@ def test_valve_law_never_nan(plant0):
             gx, gu = jac(plant0, xs, u)
             assert np.all(np.isfinite(gx)) and np.all(np.isfinite(gu))
             gp = GRAD_PARAMS(plant0, xs, u)
-            assert all(np.all(np.isfinite(l)) for l in jax.tree_util.tree_leaves(gp))
+            assert all(np.all(np.isfinite(ell)) for ell in jax.tree_util.tree_leaves(gp))
     # beyond supply, opening the valve towards the high side gives zero flow
     act = plant0.actuators
     p_hi = 1.5 * act.Ps

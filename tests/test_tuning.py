@@ -1,6 +1,7 @@
 """Gain tuning: the parameterisation, the guards, checkpoints and resume, the margin."""
 
 import dataclasses
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp

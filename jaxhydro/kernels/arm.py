@@ -52,7 +52,7 @@ class ArmSpec:
         return dict(self.nonzero)[name]
 
     @classmethod
-    def from_arm(cls, arm, gravity, batched: bool = False) -> "ArmSpec":
+    def from_arm(cls, arm, gravity, batched: bool = False) -> ArmSpec:
         """Raises `UnsupportedArm` (naming the reason) if the geometry is traced.
 
         batched: every leaf has a leading batch axis (the geometry the same for
@@ -115,7 +115,7 @@ class ArmScalars:
     gravity: tuple
 
     @classmethod
-    def from_arm(cls, spec: ArmSpec, arm, gravity) -> "ArmScalars":
+    def from_arm(cls, spec: ArmSpec, arm, gravity) -> ArmScalars:
         n = spec.n_joints
         return cls(
             origin=_entries(arm.joint_origin, spec.flags("joint_origin")),

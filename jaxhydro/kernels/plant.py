@@ -20,7 +20,6 @@ import jax
 import jax.numpy as jnp
 
 from ..utils import where
-
 from . import arm as karm
 from . import scalar as s
 from . import symbolic
@@ -74,7 +73,7 @@ class PlantKernel:
     base: tuple | None  # the closed form's base parameters (`kernels.symbolic`), if it has one
 
     @classmethod
-    def build(cls, plant, spec: karm.ArmSpec | None = None) -> "PlantKernel":
+    def build(cls, plant, spec: karm.ArmSpec | None = None) -> PlantKernel:
         spec = spec or karm.ArmSpec.from_arm(plant.arm, plant.gravity)
         arm = karm.ArmScalars.from_arm(spec, plant.arm, plant.gravity)
         closed_form = symbolic.load(spec)

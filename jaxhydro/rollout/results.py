@@ -8,8 +8,8 @@ scalars (the fast kernel, where under vmap every entry is a (B,) array).
 
 from __future__ import annotations
 
+import enum
 import functools
-from typing import ClassVar
 
 import equinox as eqx
 import jax
@@ -22,19 +22,34 @@ from ..utils import where
 _map = jax.tree_util.tree_map
 
 
-class Status:
-    """Per-run outcome codes of `SimResult.status`."""
+class Status(enum.IntEnum):
+    """Per-sample outcome codes of `SimResult.status` and of a study's per-sample results.
+
+    The rollout sets 0-4; `monte_carlo` adds `REJECTED` for a sample whose drawn
+    parameters fall outside their physical range (it is never simulated).
+    """
 
     FINISHED = 0  # ran to t_final
     NONFINITE = 1  # NaN or inf in the state
     DIVERGED = 2  # tracking error beyond max_error
     OVERPRESSURE = 3  # |P_L| beyond the supply pressure
     SOLVER_FAILED = 4  # continuous mode: the adaptive solver gave up
-    NAMES: ClassVar = {0: "finished", 1: "non-finite", 2: "diverged", 3: "pressure beyond supply", 4: "solver failed"}
+    REJECTED = 5  # a study's sample with parameters outside their range: not simulated
+
+    @property
+    def label(self) -> str:
+        """A short human-readable name ("pressure beyond supply")."""
+        return _LABELS[self]
 
     @classmethod
-    def name(cls, code) -> str:
-        return cls.NAMES[int(code)]
+    def describe(cls, code) -> str:
+        """The label of an integer code (a traced-free array scalar or int)."""
+        return cls(int(code)).label
+
+
+_LABELS = {Status.FINISHED: "finished", Status.NONFINITE: "non-finite", Status.DIVERGED: "diverged",
+           Status.OVERPRESSURE: "pressure beyond supply", Status.SOLVER_FAILED: "solver failed",
+           Status.REJECTED: "rejected"}  # fmt: skip
 
 
 class Summary(eqx.Module):

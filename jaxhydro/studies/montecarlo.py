@@ -16,7 +16,7 @@ every controller's per-sample metrics, written atomically as each chunk
 finishes), then `summary.json`, `envelope.npz` and the figures. A killed run
 resumes with `resume=True`: finished chunks are read back, not recomputed.
 
-Per-sample status: the rollout's (`Status`, 0 finished) or REJECTED (5): a
+Per-sample status: a `Status` (0 finished), `Status.REJECTED` for a
 sample whose parameters fall outside their physical range (a negative mass
 from a wide normal) is not clipped but rejected, counted and not simulated.
 Failed and rejected samples are counted by status and left out of the
@@ -35,14 +35,16 @@ import time
 
 import jax
 import numpy as np
-from tqdm.auto import tqdm  # at import, not inside the study: its clock runs beside a compiling thread
+from tqdm.auto import (
+    tqdm,  # at import, not inside the study: its clock runs beside a compiling thread
+)
 
 from .._version import __version__
 from ..rollout import Status
 from . import batch as batch_lib
 from .uncertainty import Uncertainty
 
-REJECTED = 5
+REJECTED = Status.REJECTED
 FAILURES = {Status.NONFINITE: "non_finite", Status.DIVERGED: "diverged", Status.OVERPRESSURE: "overpressure",
             Status.SOLVER_FAILED: "solver_failed", REJECTED: "rejected"}  # fmt: skip
 QUANTILES = (("q05", 0.05), ("q50", 0.50), ("q95", 0.95), ("q99", 0.99))

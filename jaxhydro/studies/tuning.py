@@ -53,11 +53,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from jax.sharding import Mesh, PartitionSpec as P
+from jax.sharding import Mesh
+from jax.sharding import PartitionSpec as P
 
 from .. import design as design_lib
-from ..ijc import DEFAULT_POLES as IJC_POLES, IJC
-from ..pismc import DEFAULT_DELTA, DEFAULT_GAMMAS, DEFAULT_POLES as PISMC_POLES, PISMC
+from ..ijc import DEFAULT_POLES as IJC_POLES
+from ..ijc import IJC
+from ..pismc import DEFAULT_DELTA, DEFAULT_GAMMAS, PISMC
+from ..pismc import DEFAULT_POLES as PISMC_POLES
 from ..rollout import Status
 from ..schedule import Scheduled
 from ..utils import compile_concurrently
@@ -78,7 +81,7 @@ class PISMCGains(eqx.Module):
 
     @classmethod
     def from_values(cls, n_joints=3, poles=PISMC_POLES, gammas=DEFAULT_GAMMAS, delta=DEFAULT_DELTA, c3=None,
-                    tune_c3=False, plant=None, reference=None) -> "PISMCGains":  # fmt: skip
+                    tune_c3=False, plant=None, reference=None) -> PISMCGains:  # fmt: skip
         poles = np.broadcast_to(np.asarray(poles, dtype=float), (n_joints, 3))
         if np.any(poles >= 0) or np.iscomplexobj(poles):
             raise ValueError(f"poles must be real and negative (rad/s) to be tuned, got {poles.tolist()}")
@@ -108,7 +111,7 @@ class IJCGains(eqx.Module):
     raw_poles: jax.Array
 
     @classmethod
-    def from_values(cls, n_joints=3, poles=IJC_POLES, **_) -> "IJCGains":
+    def from_values(cls, n_joints=3, poles=IJC_POLES, **_) -> IJCGains:
         poles = np.broadcast_to(np.asarray(poles, dtype=float), (n_joints, 3))
         if np.any(poles >= 0):
             raise ValueError(f"poles must be real and negative (rad/s) to be tuned, got {poles.tolist()}")
@@ -136,7 +139,7 @@ class ScheduledGains(eqx.Module):
     knots: tuple = eqx.field(static=True)
 
     @classmethod
-    def constant(cls, gains, knots) -> "ScheduledGains":
+    def constant(cls, gains, knots) -> ScheduledGains:
         """The same gains at every knot (a schedule that starts where fixed gains are)."""
         k = len(knots)
         return cls(jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (k,) + a.shape), gains),

@@ -201,13 +201,13 @@ class Uncertainty:
         self.dists = dict(sorted(dists.items()))
 
     @classmethod
-    def paper_default(cls) -> "Uncertainty":
+    def paper_default(cls) -> Uncertainty:
         """Payload uniform 0-10 kg; beta_e, Kt, Vt, Bm, Ps one factor per sample, uniform 0.9-1.1."""
         rel = {k: Uniform(0.9, 1.1, relative=True) for k in ("beta_e", "Kt", "Vt", "Bm", "Ps")}
         return cls(payload=Uniform(0.0, 10.0), **rel)
 
     @classmethod
-    def from_json(cls, spec) -> "Uncertainty":
+    def from_json(cls, spec) -> Uncertainty:
         """From a dict, a JSON string or a path to a JSON file (the CLI's --uncertainty)."""
         if isinstance(spec, (str, pathlib.Path)) and not str(spec).lstrip().startswith("{"):
             path = pathlib.Path(spec)
