@@ -1,19 +1,28 @@
 """jaxhydro: hydraulically actuated robot manipulators and their robust controllers, in JAX.
 
-The physics is described in docs/model.md (in the repository); docstrings cite its
-sections and the paper's equation numbers. Importing jaxhydro turns on JAX's float64 mode (stiff
-hydraulics need it); set JAXHYDRO_X64=0 before import to keep float32, or cast
-a plant with `jaxhydro.astype(plant, jnp.float32)`.
+The physics is described in docs/model.md; docstrings cite its sections and the paper's
+equation numbers. Importing jaxhydro
+
+* turns on JAX's float64 mode (stiff hydraulics need it); set JAXHYDRO_X64=0 before import
+  to keep float32, or cast a plant with `jaxhydro.astype(plant, jnp.float32)`;
+* configures XLA for this package if JAX has not started yet and the user has not set
+  XLA_FLAGS: one CPU device per core and the compiler flags of `jaxhydro.xla_flags()`
+  (`jaxhydro._xla`); JAXHYDRO_CONFIGURE_XLA=0 opts out.
 """
 
 import os as _os
 
 import jax as _jax
 
+from . import _xla
+
+_xla.configure()
 if _os.environ.get("JAXHYDRO_X64", "1") != "0":
     _jax.config.update("jax_enable_x64", True)
 
+# the rest after configuring XLA (E402), before anything computes
 from ._version import __version__
+from ._xla import xla_flags
 from .actuator import Actuators
 from .arm import Arm, anthropomorphic_arm
 from .controller import AbstractController, ControlInfo, ControllerState
@@ -40,6 +49,7 @@ from .utils import astype
 
 __all__ = [
     "__version__",
+    "xla_flags",
     "AbstractController",
     "AbstractSwitching",
     "BoundaryLayer",

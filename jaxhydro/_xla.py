@@ -1,75 +1,44 @@
-"""XLA's start-up flags: what the CLI, the benchmarks and the test suite set before JAX
-starts its CPU backend (XLA reads XLA_FLAGS once, when the first computation runs).
+"""How jaxhydro configures XLA, once, when it is imported.
 
-* One host device per CPU core, so that batches shard over every core.
-* XLA's classic CPU loop emitters instead of its fusion emitters
-  (``--xla_cpu_use_fusion_emitters=false``, `CPU_FLAGS`; per program `compiler_options()`):
-  on this package's programs they compile faster and run faster. Measured on the 2-core
-  machine (jaxlib 0.10.2, same-phase pairs, 2026-12-17): a Monte Carlo chunk program
-  (2,000 samples on 2 devices) compiles in 2.75-2.99 s instead of 3.81 s and runs a
-  chunk in 1.42-1.47 s instead of 1.62-1.68 s; the 3 s rollout at batch 1,024 on one core
-  1.34-1.38 s instead of 1.63-1.64 s; a tuning value-and-gradient (batch 64, 3 s)
-  1.12-1.16 s instead of 1.17-1.18 s, its first call 30-32 s instead of 48-50 s; at
-  batch 1 the pairs were within the VM's noise (perhaps 0-10 % slower). (Earlier code,
-  before the batch-last kernel, ran slower with them, so keep measuring.)
-* 512-bit vectors where the CPU has them (``--xla_cpu_prefer_vector_width=512``, also in
-  `CPU_FLAGS`): LLVM's default for AVX-512 CPUs is 256-bit code, and the rollout is
-  elementwise work on (B,) arrays. Measured on the 2-core Intel VM (Xeon, AVX-512,
-  fourteenth session, same-phase pairs): the 3 s rollout at batch 1,024 on one device
-  2.16-2.32 s -> 1.62-1.67 s; sharded over 2 devices (`python -m benchmarks throughput`)
-  817 -> 1,200 trajectories/s at batch 1,024, 935 -> 1,177 at 4,096, 711 -> 924 at
-  16,384; a 10,000-sample Monte Carlo 406-408 -> 498-506 trajectories/s; batch 1 and
-  the tuning gradient unchanged (within the VM's noise). Results agree to rounding
-  (the Monte Carlo summary to every printed digit; `jaxhydro reproduce`, at LLVM level 0,
-  bit for bit). On CPUs without AVX-512 the preference changes nothing.
-* Small loops as one kernel (`SMALL_LOOP_FLAGS`, XLA_FLAGS only: backend options that
-  `jax.jit(compiler_options=)` cannot set): XLA's thunk runtime runs every fused kernel of
-  a loop body as a task of its own, ~0.1-0.3 us each, and the rollout's period is ~180
-  kernels forward (~1,200 in reverse), so small batches ran on that overhead alone.
-  `xla_cpu_small_while_loop_byte_threshold` (raised from its default to 1e9 bytes per
-  iteration) lets XLA compile a whole while loop into one kernel, where the loop holds no
-  library call: no Eigen dot (hence `kernels.scalar.materialize`'s sum form under these
-  flags) and no YNNPACK fusion (``--xla_cpu_experimental_ynn_fusion_type=`` empty: off).
-  Measured on the 2-core Intel VM (twelfth session, VM phases vary by +-30 %): the 3 s
-  rollout at batch 1 on one device 0.085-0.11 s -> 0.0065-0.0097 s; at batch 64 0.33-0.41 s
-  -> 0.14-0.15 s; at batch 1,024 2.30-2.44 s -> 1.63-1.72 s (same-phase pairs); results
-  equal to the printed digits, and the boundary-layer runs of `jaxhydro reproduce` to
-  1e-9 (its chattering runs, chaotic, differ by rounding as before).
-* `fast_compile`: besides, LLVM's optimisation level 0 for the machine code
-  (``--xla_backend_optimization_level=0``): programs compile another 20-30 % faster
-  (a tuning value-and-gradient 16.4 s -> 13.2 s, a forward rollout 4.4 s -> 3.0 s,
-  reproduce 19.3 s -> 16.5 s) but run slower: the 3 s rollout 10 % slower at batch 1
-  (reproduce's runs), 3.4x slower at batch 1,024, and results agree to rounding (5e-12
-  on reproduce's boundary-layer metrics). So it serves compile-bound work with small
-  batches only: `jaxhydro reproduce` and the test suite; the studies keep level 2.
-  (Level 0 with the fusion emitters is far worse: a gradient 75x slower.)
-* One LLVM module per program (``--xla_cpu_parallel_codegen_split_count=1``, in
-  `CPU_FLAGS`): splitting a module to generate its code on several threads cost more
-  than it saved. First seen with `fast_compile` (tenth session, same-phase pairs: the
-  tuning value-and-gradient of the tests 13.9-14.1 s -> 11.2-12.1 s; reproduce
-  39.1-39.9 s -> 36.1-38.0 s); then at level 2 on a 2-core AMD EPYC VM (fifteenth
-  session, alternating runs): a Monte Carlo chunk program (2,000 samples, 2 devices)
-  compiles in 2.5-2.8 s instead of 2.7-3.2 s, the throughput benchmark's rollouts trace
-  and compile in 2.1-3.0 s instead of 2.2-3.3 s (mean of ten 2.37 vs 2.56 s), and run
-  as fast (within the VM's noise).
+XLA reads its flags (`XLA_FLAGS`) and JAX its CPU device count when the first
+computation starts the backend, so `import jaxhydro` sets them before that
+(`configure`), unless the user has set `XLA_FLAGS` or `JAXHYDRO_CONFIGURE_XLA=0`:
 
-An unknown flag in XLA_FLAGS is fatal to XLA, so these flags are only passed on
-the jaxlib releases they were checked on (`CHECKED_JAXLIB`); elsewhere
-only the device count is set.
+* one CPU device per core (JAX's `jax_num_cpu_devices`), so batches shard over every core;
+* XLA's classic CPU loop emitters (``--xla_cpu_use_fusion_emitters=false``): on these
+  programs they compile and run faster than the fusion emitters;
+* 512-bit vectors where the CPU has them (``--xla_cpu_prefer_vector_width=512``): the
+  rollout is elementwise work on (batch,) arrays, and LLVM's default is 256 bits;
+* one LLVM module per program (``--xla_cpu_parallel_codegen_split_count=1``): splitting a
+  module over threads costs more than it saves on these programs;
+* small loops as one kernel (`SMALL_LOOP_FLAGS`): XLA's CPU runtime otherwise runs every
+  fused kernel of a loop body as a task of its own, and a control period is ~180 of them;
+  a loop is one kernel only where it holds no library call (no YNNPACK fusion, no dot:
+  hence `kernels.scalar.materialize`'s sum form where these flags are in force).
+
+`docs/performance.md` gives each choice with the benchmark that shows it. The flags are
+passed only on the jaxlib releases they were checked on (`CHECKED_JAXLIB`): an unknown
+flag is fatal to XLA. `xla_flags()` returns the string for users who start XLA
+themselves; `small_loops()` says, read once, whether XLA runs with the small-loop flags.
 """
 
 from __future__ import annotations
 
+import functools
 import os
+import warnings
 from importlib import metadata
 
 CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false", "--xla_cpu_prefer_vector_width=512",
              "--xla_cpu_parallel_codegen_split_count=1")
-# XLA_FLAGS only: a backend option, which `jax.jit(compiler_options=)` cannot set
+# XLA_FLAGS only: backend options, which `jax.jit(compiler_options=)` cannot set
 SMALL_LOOP_FLAGS = ("--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=1000000000",
                     "--xla_cpu_experimental_ynn_fusion_type=")
+# LLVM at -O0: compiles a quarter faster, runs slower at large batches (compile-bound work only)
 FAST_COMPILE_FLAGS = ("--xla_backend_optimization_level=0",)
 CHECKED_JAXLIB = ("0.10.",)  # release prefixes on which XLA takes these flags
+_MARK = "JAXHYDRO_XLA_FLAGS"  # the XLA_FLAGS jaxhydro set, so child processes know them as ours
+_SMALL_LOOP_MIN_BYTES = 10**8
 
 
 def _jaxlib_version() -> str:
@@ -79,28 +48,120 @@ def _jaxlib_version() -> str:
         return ""
 
 
-def default_flags(devices: int | None = None, fast_compile: bool = False) -> str:
-    """XLA_FLAGS for `devices` host devices (default: one per core)."""
+def _checked() -> bool:
+    return _jaxlib_version().startswith(CHECKED_JAXLIB)
+
+
+def xla_flags(devices: int | None = None, fast_compile: bool = False) -> str:
+    """The XLA_FLAGS jaxhydro runs with, for users who start XLA themselves.
+
+    Set it before JAX starts (e.g. ``XLA_FLAGS="$(python -c 'import jaxhydro;
+    print(jaxhydro.xla_flags())')" python script.py``); a plain ``import jaxhydro`` before
+    any JAX computation does the same by itself.
+
+    Arguments:
+        devices: host CPU devices to ask for (default: one per core).
+        fast_compile: add LLVM's optimisation level 0, for compile-bound work with small
+            batches (the test suite, `jaxhydro reproduce`): programs compile faster, run slower.
+
+    Returns:
+        The flags, space-separated; only the device count on jaxlib releases the other
+        flags were not checked on.
+    """
     flags = [f"--xla_force_host_platform_device_count={devices or os.cpu_count() or 1}"]
-    if _jaxlib_version().startswith(CHECKED_JAXLIB):
+    if _checked():
         flags.extend(CPU_FLAGS + SMALL_LOOP_FLAGS + (FAST_COMPILE_FLAGS if fast_compile else ()))
     return " ".join(flags)
 
 
+def _compiler_flags(fast_compile: bool) -> str:
+    return " ".join(xla_flags(fast_compile=fast_compile).split()[1:])
+
+
+def _ours() -> bool:
+    """Whether XLA_FLAGS is unset or was set by jaxhydro (here or in a parent process)."""
+    return "XLA_FLAGS" not in os.environ or os.environ.get("XLA_FLAGS") == os.environ.get(_MARK)
+
+
+def configure(fast_compile: bool = False) -> bool:
+    """Configure XLA for jaxhydro if the user has not: see the module's docstring.
+
+    Called by ``import jaxhydro``; the CLI and the test suite call it again with
+    `fast_compile`. Leaves a user's `XLA_FLAGS` alone, does nothing with
+    `JAXHYDRO_CONFIGURE_XLA=0`, and warns once (with the fix) where JAX's backend has
+    already started.
+
+    Arguments:
+        fast_compile: also LLVM's optimisation level 0 (see `xla_flags`).
+
+    Returns:
+        Whether jaxhydro's settings are the ones XLA will start with.
+    """
+    if os.environ.get("JAXHYDRO_CONFIGURE_XLA", "1") == "0" or not _ours():
+        return False
+    import jax
+
+    from ._compat import backends_initialized
+
+    if backends_initialized():
+        _warn_started()
+        return False
+    flags = _compiler_flags(fast_compile)
+    if flags:
+        os.environ["XLA_FLAGS"] = os.environ[_MARK] = flags
+    if "JAX_NUM_CPU_DEVICES" not in os.environ:
+        jax.config.update("jax_num_cpu_devices", os.cpu_count() or 1)
+    return True
+
+
+@functools.cache
+def _warn_started() -> None:
+    warnings.warn(
+        "jaxhydro was imported after JAX started its backend, so XLA runs without jaxhydro's "
+        "settings (one CPU device, small batches up to 10x slower): import jaxhydro before any JAX "
+        "computation, or start Python with XLA_FLAGS set to jaxhydro.xla_flags() "
+        "(JAXHYDRO_CONFIGURE_XLA=0 silences this)", stacklevel=3)
+
+
+def small_loops_in(flags: str) -> bool:
+    """Whether an XLA_FLAGS string asks XLA to compile small loops as one kernel: a
+    small-loop byte threshold of at least 1e8 and YNNPACK fusion off, in any order and
+    next to any other flags or backend options.
+
+    Arguments:
+        flags: an XLA_FLAGS value.
+
+    Returns:
+        True where both settings are present.
+    """
+    options, ynn_off = {}, False
+    for flag in flags.split():
+        name, _, value = flag.lstrip("-").partition("=")
+        if name == "xla_backend_extra_options":
+            options.update(kv.partition("=")[::2] for kv in value.split(","))
+        elif name == "xla_cpu_experimental_ynn_fusion_type":
+            ynn_off = value == ""
+    threshold = options.get("xla_cpu_small_while_loop_byte_threshold", "0")
+    return ynn_off and threshold.isdigit() and int(threshold) >= _SMALL_LOOP_MIN_BYTES
+
+
+@functools.cache
 def small_loops() -> bool:
-    """Whether XLA runs with `SMALL_LOOP_FLAGS` (read from XLA_FLAGS, which XLA reads once):
-    `jaxhydro.kernels.scalar.materialize` takes the form that keeps a loop one kernel."""
-    flags = os.environ.get("XLA_FLAGS", "").split()
-    return all(f in flags for f in SMALL_LOOP_FLAGS)
+    """Whether XLA runs with `SMALL_LOOP_FLAGS`: read once, from the XLA_FLAGS in force when
+    first asked (XLA reads them once, when it starts)."""
+    return small_loops_in(os.environ.get("XLA_FLAGS", ""))
 
 
 def compiler_options() -> dict:
-    """`CPU_FLAGS` as `jax.jit(..., compiler_options=...)` takes them, for the programs a
-    Python user compiles through the library (a Monte Carlo chunk) without the CLI's
-    XLA_FLAGS; empty off the CPU or on unchecked jaxlib releases."""
+    """`CPU_FLAGS` as `jax.jit(..., compiler_options=...)` takes them, for the programs
+    the library compiles itself (a Monte Carlo chunk) whatever XLA_FLAGS holds.
+
+    Returns:
+        Option names to typed values; empty off the CPU or on unchecked jaxlib releases.
+    """
     import jax
 
-    if jax.default_backend() != "cpu" or not _jaxlib_version().startswith(CHECKED_JAXLIB):
+    if jax.default_backend() != "cpu" or not _checked():
         return {}
     options = {}
     for flag in CPU_FLAGS:
@@ -110,6 +171,6 @@ def compiler_options() -> dict:
 
 
 def set_default_flags(fast_compile: bool = False) -> None:
-    """Set XLA_FLAGS to `default_flags` unless the user set it."""
-    if "XLA_FLAGS" not in os.environ:
-        os.environ["XLA_FLAGS"] = default_flags(fast_compile=fast_compile)
+    """`configure(fast_compile)`, for the CLI, the benchmarks and the test suite."""
+    configure(fast_compile=fast_compile)
+

@@ -9,6 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._compat import under_jit
+
 
 def is_host_value(x) -> bool:
     """True for a value that is neither a JAX array nor a tracer (a Python number, a list,
@@ -69,11 +71,9 @@ def batched_like(tree, inputs):
 
 
 def staging() -> bool:
-    """Whether the caller is being traced into a program (under `jax.jit`, maybe inside other
-    transformations), not run eagerly under `jax.vmap` or `jax.grad` alone. JAX has no public
-    test for it; where its private one is missing, True."""
-    probe = getattr(jax._src.core, "unsafe_am_i_under_a_jit", None)
-    return True if probe is None else bool(probe())
+    """Whether the caller is being traced into a program (under `jax.jit`), not run eagerly
+    under `jax.vmap` or `jax.grad` alone (`_compat.under_jit`)."""
+    return under_jit()
 
 
 @contextlib.contextmanager

@@ -183,8 +183,8 @@ def test_materialize_forms_are_the_identity_and_differentiate_alike(monkeypatch)
     w = (1.0, 2.0, 3.0)
     f = lambda a, b, c: sum(v * wi for v, wi in zip(scalar.materialize((a, b, c)), w))
     for flags in ("", " ".join(_xla.SMALL_LOOP_FLAGS)):
-        monkeypatch.setenv("XLA_FLAGS", flags)
-        assert _xla.small_loops() == bool(flags)
+        assert _xla.small_loops_in(flags) == bool(flags)
+        monkeypatch.setattr(_xla, "small_loops", lambda flags=flags: _xla.small_loops_in(flags))
         for batch in (1, 16):
             x = jnp.asarray(np.random.default_rng(batch).normal(size=(3, batch)))
             fn = jax.vmap(lambda a, b, c: scalar.materialize((a, b, c)))
@@ -215,7 +215,7 @@ def test_materialize_in_gradient_stacks_only_where_differentiated(monkeypatch):
     from jaxhydro import _xla
     from jaxhydro.kernels import scalar
 
-    monkeypatch.setenv("XLA_FLAGS", " ".join(_xla.SMALL_LOOP_FLAGS))  # the sum form: no dot to count
+    monkeypatch.setattr(_xla, "small_loops", lambda: True)  # the sum form: no dot to count
     w, batch = (1.0, 2.0, 3.0), 16
     x = jnp.asarray(np.random.default_rng(0).normal(size=(3, batch)))
 

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 from jax.custom_batching import custom_vmap
 
-from .._xla import small_loops
+from .. import _xla
 
 _SNAP = 1e-15  # constants this close to 0 or +-1 are taken as exactly 0 or +-1
 
@@ -172,7 +172,7 @@ def _product_form(values):
 
 
 def _barrier_form(values):
-    return (_sum_form if small_loops() else _product_form)(values)
+    return (_sum_form if _xla.small_loops() else _product_form)(values)
 
 
 _barrier = custom_vmap(_barrier_form)
@@ -209,10 +209,10 @@ def materialize(values):
     batch 64 ran 1.5x slower for it). An optimization barrier would say the same,
     but XLA's CPU pipeline removes barriers before fusion. The operation: a sum
     with zeros where XLA runs small loops as one kernel (`jaxhydro._xla.small_loops`,
-    the CLI's default: a library call, such as Eigen's dot, would keep a loop from
+    jaxhydro's default: a library call, such as Eigen's dot, would keep a loop from
     being one kernel), else a product with the identity matrix (without those flags
-    XLA hands the sum to YNNPACK, 50 % slower at batch 1,024). Its derivative is the
-    identity (`custom_jvp`: forward and reverse mode).
+    XLA hands the sum to YNNPACK, which is slower at large batches). Its derivative is
+    the identity (`custom_jvp`: forward and reverse mode).
     """
     return _identity(tuple(values))
 

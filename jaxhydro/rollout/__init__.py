@@ -44,6 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._compat import unwrap_jit
 from ..controller import AbstractController
 from ..kernels.arm import ArmSpec, UnsupportedArm
 from ..plant import AbstractPlant, Plant
@@ -205,19 +206,18 @@ def compile_ahead(runs, workers: int | None = None) -> None:
 def run_prepared(plant, controller, reference, x0, max_error, cfg, spec):
     """The rollout of settings checked by `_prepare`: the fast loop where the kernel applies
     (spec) in sampled mode; else the reference loop, or the continuous loop (on the kernel's
-    right-hand side where spec is given). Traced into a user's program (an argument a
-    tracer, under `jax.jit`: `utils.staging`) the loop is traced inline, not as a jitted
-    function of its own that vmap would batch in a second pass: the Monte Carlo chunk
-    program 3,488 -> 3,072 jaxpr equations and its compile 2.1-2.2 -> 1.95-2.1 s,
-    `jit(vmap(simulate))` at batch 1,024 1.29-1.40 -> 1.23-1.28 s (AMD VM, alternating).
-    Under an eager `jax.vmap` or `jax.grad` alone the jitted loop is called, so that the
-    transformation makes one compiled program, not one per operation (eager vmap, batch 3,
-    0.1 s: first call 11.8 -> 6.7 s, the next 5.4 -> 0.03 s; twenty-first session). The
-    garbage collector is paused meanwhile (`utils.gc_paused`): a call that traces traces faster."""
+    right-hand side where spec is given).
+
+    Traced into a user's program (an argument is a tracer, under `jax.jit`) the loop is
+    traced inline rather than as a jitted function of its own, which vmap would batch in a
+    second pass (a smaller program that compiles faster). Under an eager `jax.vmap` or
+    `jax.grad` alone the jitted loop is called, so the transformation makes one compiled
+    program, not one per operation. The garbage collector is paused meanwhile
+    (`utils.gc_paused`): tracing allocates many short-lived objects."""
     program = simulate_fast if spec is not None and cfg.mode == "sampled" else simulate_reference
     traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves((plant, controller, reference, x0)))
     if traced and staging():
-        program = program.__wrapped__  # the function under equinox's jit
+        program = unwrap_jit(program)
     with gc_paused():
         return program(plant, controller, reference, x0, max_error, cfg, spec)
 
