@@ -21,6 +21,7 @@ if _os.environ.get("JAXHYDRO_X64", "1") != "0":
     _jax.config.update("jax_enable_x64", True)
 
 # the rest after configuring XLA (E402), before anything computes
+from . import capacity
 from ._version import __version__
 from ._xla import xla_flags
 from .actuator import Actuators
@@ -50,6 +51,7 @@ from .utils import astype
 __all__ = [
     "__version__",
     "xla_flags",
+    "capacity",
     "AbstractController",
     "AbstractSwitching",
     "BoundaryLayer",

@@ -23,7 +23,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .kernels.arm import ArmSpec, UnsupportedArm
-from .kernels.plant import PlantKernel
+from .kernels.plant import PlantKernel, overridden_dynamics
 from .pismc import PISMC
 from .plant import Plant
 from .rollout import SimResult, simulate
@@ -31,7 +31,16 @@ from .switching import safe_norm
 
 
 class UncertaintyBounds(eqx.Module):
-    """alpha, beta, mu over all samples; per-payload values (P,); kappa = cond(C B_bar)."""
+    """The uncertainty bounds of docs/model.md 4-5, per payload and over all of them.
+
+    Attributes:
+        payloads: (P,) kg.
+        alpha_per_payload: (P,) sup ||H X|| / ||X|| at each payload.
+        beta_per_payload: (P,) sup ||E|| at each payload.
+        mu_per_payload: (P,) the smallest eigenvalue of the symmetric part of
+            C B_bar (I + E) (C B_bar)^-1 at each payload.
+        kappa: () the condition number of C B_bar.
+    """
 
     payloads: Float[Array, " p"]
     alpha_per_payload: Float[Array, " p"]
@@ -41,20 +50,24 @@ class UncertaintyBounds(eqx.Module):
 
     @property
     def alpha(self):
+        """alpha over every payload (the largest)."""
         return jnp.max(self.alpha_per_payload)
 
     @property
     def beta(self):
+        """beta over every payload (the largest)."""
         return jnp.max(self.beta_per_payload)
 
     @property
     def mu(self):
+        """mu over every payload (the smallest)."""
         return jnp.min(self.mu_per_payload)
 
 
 def _fast_spec(plant):
-    """The fast kernel's ArmSpec for plant, or None where the kernel does not apply."""
-    if isinstance(plant, Plant):
+    """The fast kernel's ArmSpec for plant, or None where the kernel does not apply (not a
+    `Plant`, dynamics overridden by a subclass, an arm the kernel cannot fold)."""
+    if isinstance(plant, Plant) and not overridden_dynamics(plant):
         try:
             return ArmSpec.from_arm(plant.arm, plant.gravity)
         except UnsupportedArm:
@@ -109,10 +122,24 @@ def uncertainty_bounds(
     n_times: int = 301,
     signs: str = "closed_loop",
 ) -> UncertaintyBounds:
-    """Estimate alpha, beta, mu at states X = Xd(t) on n_times points of [0, t_final].
+    """Estimate alpha, beta and mu at the reference states X = Xd(t) on n_times points of [0, t_final].
 
-    signs: "closed_loop" takes sgn(U) from a rollout of `controller` on the
-    plant at each payload (same times); "all" takes the worst of the 2^N patterns.
+    Arguments:
+        plant: the `Plant` (its payload is replaced by each of `payloads`).
+        controller: the `PISMC` whose nominal model and surface the bounds are taken against.
+        reference: the reference motion.
+        payloads: (P,) payloads sampled, kg.
+        t_final: the end of the sampled interval, s.
+        n_times: sample times along the reference.
+        signs: "closed_loop" takes sgn(U) from a rollout of `controller` on the plant at
+            each payload (same times); "all" takes the worst of the 2^N patterns.
+
+    Returns:
+        The `UncertaintyBounds`.
+
+    Raises:
+        ValueError: an unknown `signs`, or (closed loop) sample times that are not a
+            multiple of the 1 ms control period.
     """
     if signs not in ("closed_loop", "all"):
         raise ValueError(f"signs must be 'closed_loop' or 'all', got {signs!r}")
@@ -151,7 +178,14 @@ def certified_gammas(controller: PISMC, bounds: UncertaintyBounds, paper: bool =
 
     With mu (docs/model.md 5): g1 > (alpha ||CB|| + ||CBK||) / mu, g2 > alpha ||CB|| / mu,
     g3 > beta ||CB|| / mu; inf when mu <= 0 (the theorem does not apply).
-    paper=True divides by (1 + beta) instead, as printed in (38)-(40).
+
+    Arguments:
+        controller: the `PISMC`.
+        bounds: its `UncertaintyBounds`.
+        paper: divide by (1 + beta) instead, as printed in (38)-(40).
+
+    Returns:
+        (3,) the certified gammas.
     """
     cb = controller.cb
     n_cb = jnp.linalg.norm(cb, ord=2)
@@ -163,8 +197,13 @@ def certified_gammas(controller: PISMC, bounds: UncertaintyBounds, paper: bool =
 
 
 class HittingReport(eqx.Module):
-    """Samples outside the boundary layer (||sigma|| > width), and the fraction of
-    them where sigma^T sigma' < 0 held."""
+    """How often the hitting condition (34) held along a rollout.
+
+    Attributes:
+        n_outside: samples outside the boundary layer (||sigma|| > width).
+        fraction_held: the fraction of them where sigma^T sigma' < 0.
+        n_samples: the samples before the run stopped.
+    """
 
     n_outside: Float[Array, ""]
     fraction_held: Float[Array, ""]
@@ -172,7 +211,17 @@ class HittingReport(eqx.Module):
 
 
 def hitting_report(plant, controller: PISMC, reference, result: SimResult) -> HittingReport:
-    """Evaluate the hitting condition (34) at every saved sample of `result` up to t_stop."""
+    """Evaluate the hitting condition (34) at every saved sample of a rollout up to t_stop.
+
+    Arguments:
+        plant: the plant the rollout ran on.
+        controller: the `PISMC` it ran with.
+        reference: the reference motion.
+        result: its `SimResult` (saved at every sample for a full count).
+
+    Returns:
+        A `HittingReport`.
+    """
     width = controller.switching.width
     # sigma' does not depend on the switching function: without it, one compiled program
     # serves the boundary-layer and the unit-vector controllers alike
@@ -208,26 +257,43 @@ def sampled_loop_margin(plant: Plant, controller: PISMC, reference, ts, dt: floa
 
         m = Ts rho / delta * ||B_r B_bar_r^-1||_2,    rho = gamma2 ||Xd|| + gamma3 ||Omega||
 
-    at the reference states Xd(t) for t in `ts` (on the sliding surface: Z = 0,
-    sigma = 0, so ||sigma|| + delta = delta), over both signs of U, P_L from the
-    reference state; the spectral norm bounds lambda_max. Returns the largest m
-    (traceable, differentiable). The true margin (||sigma|| > 0) is smaller. A gain
-    schedule of PISMCs (`jaxhydro.schedule.Scheduled`) is scored at each t with the
-    gains in force then. spec: the
-    arm's `ArmSpec`, for a plant whose geometry is traced (a study's sample); by default
-    the fast kernel is used where the plant's geometry allows it (resolved here, before the
-    jit traces the plant).
+    at the reference states Xd(t) (on the sliding surface: Z = 0, sigma = 0, so
+    ||sigma|| + delta = delta), over both signs of U, P_L from the reference state; the
+    spectral norm bounds lambda_max. The true margin (||sigma|| > 0) is smaller. The loop
+    chatters past about 2.2.
+
+    Arguments:
+        plant: the plant.
+        controller: a `PISMC`, or a gain schedule of them (`jaxhydro.schedule.Scheduled`),
+            scored at each t with the gains in force then.
+        reference: the reference motion.
+        ts: (T,) times, s.
+        dt: the control period Ts, s.
+        spec: the arm's `ArmSpec`, for a plant whose geometry is traced (a study's sample);
+            by default the fast kernel is used where the plant's geometry allows it.
+
+    Returns:
+        () the largest m over `ts` (traceable, differentiable).
     """
     return _margin(plant, controller, reference, ts, dt, spec if spec is not None else _fast_spec(plant))
 
 
 def top_eigenvalue(a: Float[Array, "n n"], squarings: int = 10) -> Float[Array, ""]:
-    """The largest eigenvalue of a symmetric positive semi-definite matrix: the Rayleigh
-    quotient of a^(2^squarings) v0 (power iteration by repeated squaring, each square
-    scaled to unit Frobenius norm). Plain matrix products, smooth in `a` where its top
-    eigenvalues are close or equal (where eigvalsh's derivative is not), and no LAPACK
-    call (eigvalsh inside the tuning cost hung XLA with the batch on 2 CPU devices).
-    Accurate to (lambda_2 / lambda_1)^(2^(squarings+1)) of the gap."""
+    """The largest eigenvalue of a symmetric positive semi-definite matrix.
+
+    The Rayleigh quotient of a^(2^squarings) v0 (power iteration by repeated squaring,
+    each square scaled to unit Frobenius norm): plain matrix products, smooth in `a` where
+    its top eigenvalues are close or equal (where eigvalsh's derivative is not), and no
+    LAPACK call, which inside a program sharded over several CPU devices can stall XLA.
+    Accurate to (lambda_2 / lambda_1)^(2^(squarings+1)) of the gap.
+
+    Arguments:
+        a: (n, n) symmetric positive semi-definite matrix.
+        squarings: the number of repeated squarings.
+
+    Returns:
+        () lambda_max.
+    """
     p = a / jnp.sqrt(jnp.sum(a * a))
     for _ in range(squarings):
         p = p @ p

@@ -287,7 +287,7 @@ def test_fast_rollout_equals_reference_rollout(plant10):
     np.testing.assert_allclose(fast.summary.rms_error, ref.summary.rms_error, rtol=1e-9)
     # a failing run stops at the same sample on both paths
     weak = jh.default_plant(payload=10.0, Ps=3e6)
-    a, b = (jh.simulate(weak, pismc, REF, t_final=0.5, kernel=k) for k in ("fast", "reference"))
+    a, b = (jh.simulate(weak, pismc, REF, t_final=0.5, kernel=k, check_capacity=False) for k in ("fast", "reference"))
     assert int(a.status) == int(b.status) == jh.Status.OVERPRESSURE
     assert float(a.t_stop) == float(b.t_stop)
 

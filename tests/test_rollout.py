@@ -205,7 +205,9 @@ def test_shared_gains_cotangents_are_summed_over_the_batch_after_the_loop(plant0
 def test_failed_runs_stop_and_say_why(pismc):
     # pressure beyond supply: a low supply cannot hold the 10 kg arm up
     weak = jh.default_plant(payload=10.0, Ps=3e6)
-    r = jh.simulate(weak, pismc, REF, t_final=T_SHORT)
+    with pytest.raises(ValueError, match=r"joint 2 needs .* N m .*x what its actuator gives"):
+        jh.simulate(weak, pismc, REF, t_final=T_SHORT)  # refused before it runs (jaxhydro.capacity)
+    r = jh.simulate(weak, pismc, REF, t_final=T_SHORT, check_capacity=False)
     assert int(r.status) == jh.Status.OVERPRESSURE
     assert float(r.t_stop) < T_SHORT
     assert all(np.all(np.isfinite(np.asarray(a))) for a in (r.x, r.u, r.q, r.load_pressure))
@@ -221,6 +223,9 @@ def test_failed_runs_stop_and_say_why(pismc):
     x0 = REF.motor_state(0.0, pismc.n_g)[0].at[0].set(jnp.nan)
     r = jh.simulate(jh.default_plant(), pismc, REF, t_final=T_SHORT, x0=x0)
     assert int(r.status) == jh.Status.NONFINITE and float(r.t_stop) == 0.0
+    # no sample counted: no statistics, never a zero error
+    assert np.all(np.isnan(r.summary.rms_error)) and np.all(np.isnan(r.summary.max_error))
+    assert not np.any(r.summary.chattering)
     # batched: statuses are per sample, not averaged
     runs = jax.vmap(lambda ps: jh.simulate(jh.default_plant(payload=10.0, Ps=ps), pismc, REF, t_final=T_SHORT))(
         jnp.array([14e6, 3e6])
@@ -360,3 +365,62 @@ def test_batched_like_changes_neither_values_nor_derivatives():
     np.testing.assert_array_equal(tangent[0], np.full(3, 2.0))
     np.testing.assert_array_equal(tangent[1], np.zeros(3))
     np.testing.assert_array_equal(tangent[2], 2 * loads)
+
+
+def test_a_motion_beyond_the_actuators_is_refused_by_joint(pismc):
+    """A 200 kg payload on the default actuators: gravity alone needs several times
+    D_m P_s / n_g; the rollout says which joints and by how much before it runs, and
+    with the check off it stops at t = 0 with NaN statistics, not a zero error."""
+    heavy = jh.default_plant(payload=200.0)
+    cap = jh.capacity.capacity(heavy, REF, T_SHORT)
+    act = heavy.actuators
+    np.testing.assert_allclose(cap.joint_capacity, np.asarray(act.Dm * act.Ps / act.n_g), rtol=1e-12)
+    # at rest at t = 0 the need is gravity's torque and the shaft spring's, at the joint
+    q0 = np.asarray(REF(0.0)[0])
+    thm0, g, gn, ng = q0 / np.asarray(act.n_g), np.asarray(act.G), np.asarray(act.Gn), np.asarray(act.n_g)
+    static = np.abs(np.asarray(jh.gravity(heavy, q0)) + (g * thm0 + g * gn * thm0**3) / ng)
+    assert np.all(cap.joint_torque >= static * (1 - 1e-9)) and cap.ratio.max() > 2
+    with pytest.raises(ValueError) as exc:
+        jh.simulate(heavy, pismc, REF, t_final=T_SHORT)
+    msg = str(exc.value)
+    assert "\n" not in msg and "D_m P_s / n_g" in msg and "check_capacity=False" in msg
+    for i in np.flatnonzero(cap.ratio > 1):
+        assert f"joint {i + 1} needs {cap.joint_torque[i]:,.0f} N m" in msg and f"{cap.ratio[i]:.2f}x" in msg
+    r = jh.simulate(heavy, pismc, REF, t_final=T_SHORT, check_capacity=False)
+    assert int(r.status) == jh.Status.OVERPRESSURE and float(r.t_stop) == 0.0
+    assert np.all(np.isnan(r.summary.rms_error))
+
+
+def test_a_study_warns_at_its_largest_payload(plant0):
+    """A study whose payload range reaches beyond the actuators: a warning naming the
+    payload and the joints; a nominal plant beyond them: an error."""
+    from jaxhydro.studies import batch
+
+    with pytest.warns(UserWarning, match=r"largest payload \(60 kg\) joint 1 needs .*; joint 2 needs"):
+        batch.check_study_capacity(plant0, REF, jh.Uncertainty(payload=jh.Uniform(0.0, 60.0)), 3.0)
+    with pytest.raises(ValueError, match="study: the reference asks more"):
+        batch.check_study_capacity(jh.default_plant(payload=200.0), REF, jh.Uncertainty.paper_default(), T_SHORT)
+
+
+class CoulombPlant(jh.Plant):
+    """A plant whose motor shafts see Coulomb friction: motor_jerk overridden."""
+
+    def motor_jerk(self, x, u):
+        _, thm_d, _ = self.split(x)
+        return super().motor_jerk(x, u) - 2e4 * jnp.tanh(thm_d / 1e-2)
+
+
+def test_overridden_dynamics_never_run_on_the_fast_kernel(plant10, pismc):
+    """The fast kernel reimplements Plant's dynamics: a subclass that overrides them runs
+    on the reference path (a warning says why), giving the subclass's dynamics;
+    kernel='fast' refuses it."""
+    friction = CoulombPlant(plant10.arm, plant10.actuators, plant10.gravity, plant10.u_max)
+    with pytest.warns(UserWarning, match=r"reference rollout: CoulombPlant.motor_jerk overridden"):
+        auto = jh.simulate(friction, pismc, REF, t_final=T_SHORT)
+    ref = jh.simulate(friction, pismc, REF, t_final=T_SHORT, kernel="reference")
+    plain = jh.simulate(plant10, pismc, REF, t_final=T_SHORT)
+    np.testing.assert_array_equal(auto.x, ref.x)
+    assert np.abs(np.asarray(auto.x - plain.x)).max() > 1e-6 * np.abs(np.asarray(plain.x)).max()
+    with pytest.raises(ValueError, match="kernel='fast' cannot run this rollout: CoulombPlant.motor_jerk"):
+        jh.simulate(friction, pismc, REF, t_final=T_SHORT, kernel="fast")
+    assert jh.capacity.capacity(friction, REF, T_SHORT).ratio.shape == (3,)  # the check calls its own P_L

@@ -15,6 +15,7 @@ State and input are tuples: x = (thm_1, thm_1', thm_1'', thm_2, ...), u = (U_1, 
 from __future__ import annotations
 
 import dataclasses
+import inspect
 
 import jax
 import jax.numpy as jnp
@@ -23,6 +24,38 @@ from ..utils import where
 from . import arm as karm
 from . import scalar as s
 from . import symbolic
+
+
+def overridden_dynamics(plant) -> list[str]:
+    """The methods and properties of `jaxhydro.Plant`, `Actuators` and `Arm` that the
+    plant's (or its parts') subclasses redefine, as "Class.name".
+
+    `PlantKernel` reimplements the base classes' dynamics, so a plant with any of these
+    must run where they are called: the reference rollout (`Plant.rhs`).
+
+    Arguments:
+        plant: a `jaxhydro.Plant` (or a subclass).
+
+    Returns:
+        The redefined names; empty where the kernel computes the plant's own dynamics.
+    """
+    from ..actuator import Actuators
+    from ..arm import Arm
+    from ..plant import Plant
+
+    found = []
+    for obj, base in ((plant, Plant), (plant.actuators, Actuators), (plant.arm, Arm)):
+        for cls in type(obj).__mro__:
+            if cls is base or not issubclass(cls, base):
+                break
+            found += [f"{cls.__name__}.{name}" for name in vars(cls)
+                      if not name.startswith("__") and name in dir(base) and _is_method(base, name)]  # fmt: skip
+    return found
+
+
+def _is_method(cls, name) -> bool:
+    attr = inspect.getattr_static(cls, name)
+    return callable(attr) or isinstance(attr, property | staticmethod | classmethod)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -44,9 +44,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import capacity
 from .._compat import unwrap_jit
 from ..controller import AbstractController
 from ..kernels.arm import ArmSpec, UnsupportedArm
+from ..kernels.plant import overridden_dynamics
 from ..plant import AbstractPlant, Plant
 from ..utils import compile_concurrently, gc_paused, staging
 from .fast import simulate_fast
@@ -128,6 +130,10 @@ def _fast_spec(plant, mode, solver, kernel):
     why = None
     if not isinstance(plant, Plant):
         why = f"the plant is a {type(plant).__name__}, not a hydraulic jaxhydro.Plant"
+    elif overridden := overridden_dynamics(plant):
+        why = f"{', '.join(overridden)} overridden (the fast kernel implements jaxhydro.Plant's own dynamics)"
+        if kernel == "auto":
+            warnings.warn(f"jaxhydro.simulate: using the reference rollout: {why}", stacklevel=3)
     elif mode == "sampled" and solver is not None and not isinstance(solver, RK4):
         why = f"solver={type(solver).__name__} (the fast kernel integrates with RK4)"
     else:
@@ -160,24 +166,49 @@ def simulate(
     checkpoint: bool = False,
     max_solver_steps: int = 1_000_000,
     kernel: str = "auto",
+    check_capacity: bool = True,
 ) -> SimResult:
-    """Run the closed loop from t = 0 to t_final (s), control period dt (s).
+    """Run the closed loop from t = 0 to t_final.
 
-    x0 defaults to the reference's initial state Xd(0) (a start on the
-    reference). In "continuous" mode `solver` defaults to Tsit5 with a PID
-    step-size controller (rtol, atol) that steps onto the reference's
-    breakpoints; samples are still reported every dt. `checkpoint=True`
-    rematerialises the loop in the backward pass (about sqrt(n) segments on the
-    fast kernel: reverse-mode memory sublinear in the horizon). `kernel`:
-    "auto" (the fast kernel where it applies, else the reference
-    implementation), "fast" (raise if it does not apply) or "reference".
-    Every setting is checked before anything is traced; bad values raise
-    ValueError (TypeError for arguments of the wrong kind).
+    Every setting is checked before anything is traced, and (with concrete values) the
+    load pressure the reference needs against each actuator's supply (`jaxhydro.capacity`).
+
+    Arguments:
+        plant: the plant (`jaxhydro.Plant`, `LinearPlant` or any `AbstractPlant`).
+        controller: an `AbstractController` (e.g. `PISMC.design(...)`, `IJC.design(...)`).
+        reference: the reference motion (e.g. `CycloidalReference`).
+        t_final: horizon, s.
+        dt: control period, s (the controller runs every dt; zero-order hold).
+        substeps: RK4 steps per control period (sampled mode).
+        mode: "sampled" (the loop a real controller runs) or "continuous" (the law
+            evaluated continuously, an adaptive diffrax solver; to check the sampled loop).
+        x0: initial motor state (3N,), default the reference's Xd(0).
+        save_every: keep every k-th sample in the result's arrays (`summary` covers all).
+        solver: a diffrax solver; default RK4 (sampled) or Tsit5 with a PID step-size
+            controller that steps onto the reference's breakpoints (continuous).
+        rtol, atol: the adaptive solver's tolerances (continuous mode).
+        max_error: a tracking error beyond this (rad) stops the run (`Status.DIVERGED`).
+        checkpoint: rematerialise the loop in about sqrt(n) segments in reverse mode
+            (memory sublinear in the horizon, one more forward pass).
+        max_solver_steps: the adaptive solver's step budget (continuous mode).
+        kernel: "auto" (the fast kernel where it applies, else the reference
+            implementation, with a warning saying why), "fast" (raise if it does not
+            apply) or "reference".
+        check_capacity: refuse a reference that needs more load pressure than some
+            actuator's supply (False: run anyway; it will stop with `Status.OVERPRESSURE`).
+
+    Returns:
+        A `SimResult`: saved samples (t, q, q_ref, u, sigma, load_pressure), `status`,
+        `t_stop` and the per-joint `summary` of every sample up to `t_stop`.
+
+    Raises:
+        ValueError: a setting out of range, or a reference beyond the actuators' capacity.
+        TypeError: an argument of the wrong kind.
     """
     cfg, spec, x0, max_error = _prepare(
         plant, controller, reference, t_final, dt, substeps=substeps, mode=mode, x0=x0, save_every=save_every,
         solver=solver, rtol=rtol, atol=atol, max_error=max_error, checkpoint=checkpoint,
-        max_solver_steps=max_solver_steps, kernel=kernel,
+        max_solver_steps=max_solver_steps, kernel=kernel, check_capacity=check_capacity,
     )  # fmt: skip
     return run_prepared(plant, controller, reference, x0, max_error, cfg, spec)
 
@@ -224,8 +255,9 @@ def run_prepared(plant, controller, reference, x0, max_error, cfg, spec):
 
 def _prepare(plant, controller, reference, t_final, dt, *, substeps=1, mode="sampled", x0=None, save_every=1,
              solver=None, rtol=1e-9, atol=1e-9, max_error=float(np.pi), checkpoint=False,
-             max_solver_steps=1_000_000, kernel="auto", spec=None):  # fmt: skip
-    """Check every setting (before anything is traced); return (cfg, spec or None, x0, max_error)."""
+             max_solver_steps=1_000_000, kernel="auto", spec=None, check_capacity=False):  # fmt: skip
+    """Check every setting (before anything is traced); return (cfg, spec or None, x0, max_error).
+    With `check_capacity`, also the reference against the actuators (`capacity.check`)."""
     _check_arguments(plant, controller, reference)
     n_steps, t_final, dt = _check_config(t_final, dt, substeps, mode, save_every, max_error)
     if kernel not in KERNELS:
@@ -233,6 +265,8 @@ def _prepare(plant, controller, reference, t_final, dt, *, substeps=1, mode="sam
     n = plant.n_joints
     if reference.n_joints != n:
         raise ValueError(f"reference has {reference.n_joints} joints, the plant {n}")
+    if check_capacity:
+        capacity.check(plant, reference, t_final)
     if spec is None:
         spec = _fast_spec(plant, mode, solver, kernel)
     if solver is None:

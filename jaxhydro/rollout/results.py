@@ -67,6 +67,9 @@ class Summary(eqx.Module):
     u_high_frequency > CHATTER_RATIO * TV(U) and > CHATTER_FLOOR * U_max
     (0.25 and 0.05; 0.5 V when U_max is inf). A chattering run still
     finishes (status 0): `SimResult.chattering` says so.
+
+    A run that fails at its first sample counts no sample: its statistics are NaN
+    (and chattering False), never a zero error.
     """
 
     rms_error: Float[Array, " n"]
@@ -169,14 +172,21 @@ class Acc(eqx.Module):
         )
 
     def summary(self, u_max) -> Summary:
+        """The statistics of the samples counted; NaN where none was (a run that failed at
+        its first sample has no error to report, and must not read as zero error)."""
         c = jnp.maximum(self.count, 1.0)
-        st = _stack
+        empty = self.count == 0
+
+        def st(x):
+            x = _stack(x)
+            return jnp.where(empty, jnp.nan, x)
+
         tv, hf = st(self.tv_u), st(self.hf_u)
         return Summary(
             rms_error=jnp.sqrt(st(self.sq_err) / c), max_error=st(self.max_err),
             rms_u=jnp.sqrt(st(self.sq_u) / c), u_total_variation=tv,
             peak_load_pressure=st(self.peak_p), saturated_fraction=st(self.n_sat) / c,
-            u_high_frequency=hf, chattering=chattering(hf, tv, u_max),
+            u_high_frequency=hf, chattering=chattering(hf, tv, u_max) & ~empty,
         )  # fmt: skip
 
 

@@ -9,14 +9,17 @@ and the function is differentiable in `values` (worst case, sensitivity, tuning)
 
 from __future__ import annotations
 
+import warnings
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .. import _xla
+from .. import _xla, capacity
 from ..kernels.arm import ArmSpec, UnsupportedArm
+from ..kernels.plant import overridden_dynamics
 from ..rollout import _prepare, run_prepared
 from ..utils import gc_paused, start_compiling
 from . import parameters
@@ -39,10 +42,28 @@ def metrics(result) -> dict:
 
 def _probe_spec(plant, probes):
     """The kernel's ArmSpec for every plant the study may build: an entry is a structural
-    zero only if it is zero on the nominal plant and at the ends of every support."""
+    zero only if it is zero on the nominal plant and at the ends of every support; raises
+    `UnsupportedArm` where the kernel does not apply (e.g. dynamics overridden by a subclass)."""
+    if overridden := overridden_dynamics(plant):
+        raise UnsupportedArm(f"{', '.join(overridden)} overridden")
     plants = [plant] + [parameters.apply(plant, v) for v in probes]
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *plants)
     return ArmSpec.from_arm(stacked.arm, stacked.gravity, batched=True)
+
+
+def check_study_capacity(plant, reference, uncertainty, t_final) -> None:
+    """The reference against the actuators (`jaxhydro.capacity`) for a study: an error where
+    the nominal plant cannot follow it, a warning where the study's largest payload cannot
+    (those samples will stop with "pressure beyond supply", counted per sample)."""
+    capacity.check(plant, reference, t_final, context="study")
+    high = uncertainty.support(plant).get("payload", (None, None))[1]
+    if high is None or not capacity.applies(plant, reference):
+        return
+    high = float(np.max(high))
+    problems = capacity.capacity(parameters.apply(plant, {"payload": high}), reference, t_final).problems()
+    if problems:
+        warnings.warn(f"at the study's largest payload ({high:g} kg) {problems}: such samples will stop with "
+                      "'pressure beyond supply'", stacklevel=3)  # fmt: skip
 
 
 class SampleRollout(eqx.Module):
@@ -61,6 +82,7 @@ class SampleRollout(eqx.Module):
               checkpoint=False, max_error=float(np.pi)):  # fmt: skip
         """Check the settings (before anything compiles) and fix the static parts."""
         parameters.check_plant(plant, uncertainty.names)
+        check_study_capacity(plant, reference, uncertainty, t_final)
         cfg, _, x0, max_error = _prepare(
             plant, controller, reference, t_final, dt, save_every=save_every, checkpoint=checkpoint,
             max_error=max_error, kernel="reference",

@@ -1,0 +1,130 @@
+"""Can the actuators drive this motion? The load pressure the reference needs, against supply.
+
+Tracking a reference exactly takes, at each instant, the load pressure
+P_L = (J_m thm'' + B_m thm' + G thm + G G_n thm^3 + n_g T(q, q', q'')) / D_m
+(docs/model.md 2), T the link torques of gravity and inertia along the motion. A
+valve can hold at most |P_L| = P_s, so each joint's motor gives at most the
+torque D_m P_s (D_m P_s / n_g at the joint). A reference that needs more cannot be
+tracked: the rollout would stop at once with "pressure beyond supply". `check`
+says so before anything is simulated, naming the joint and by how much.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._checks import is_concrete
+from .kernels.arm import ArmSpec, UnsupportedArm
+from .kernels.plant import PlantKernel, overridden_dynamics
+from .plant import Plant
+
+N_TIMES = 201  # samples of the motion the check evaluates (the peak within ~0.5 % of the horizon)
+
+
+@dataclasses.dataclass(frozen=True)
+class Capacity:
+    """The load the motion puts on each actuator, per joint (arrays of shape (N,)).
+
+    Attributes:
+        needed_pressure: peak |P_L| the reference needs, Pa.
+        supply_pressure: P_s, Pa.
+        time: when the peak comes, s.
+        joint_torque: the peak as a torque at the joint, D_m |P_L| / n_g, N m.
+        joint_capacity: D_m P_s / n_g, N m.
+    """
+
+    needed_pressure: np.ndarray
+    supply_pressure: np.ndarray
+    time: np.ndarray
+    joint_torque: np.ndarray
+    joint_capacity: np.ndarray
+
+    @property
+    def ratio(self) -> np.ndarray:
+        """needed / available, per joint (above 1: the motion cannot be tracked)."""
+        return self.needed_pressure / self.supply_pressure
+
+    def problems(self, limit: float = 1.0) -> str:
+        """One line naming every joint whose ratio exceeds `limit`; empty if none does."""
+        parts = [f"joint {i + 1} needs {self.joint_torque[i]:,.0f} N m at t = {self.time[i]:.2f} s, "
+                 f"{self.ratio[i]:.2f}x what its actuator gives (D_m P_s / n_g = {self.joint_capacity[i]:,.0f} N m)"
+                 for i in np.flatnonzero(self.ratio > limit)]  # fmt: skip
+        return "; ".join(parts)
+
+
+def _kernel_spec(plant):
+    """The fast kernel's geometry where it computes this plant's P_L (it compiles faster)."""
+    if isinstance(plant, Plant) and not overridden_dynamics(plant):
+        try:
+            return ArmSpec.from_arm(plant.arm, plant.gravity)
+        except UnsupportedArm:
+            pass
+    return None
+
+
+@eqx.filter_jit
+def _peaks(plant, reference, ts, spec):
+    n_g = plant.n_g
+    xs = jax.vmap(lambda t: reference.motor_state(t, n_g)[0])(ts)
+    if spec is None:
+        p = jax.vmap(plant.load_pressure)(xs)
+    else:
+        kernel = PlantKernel.build(plant, spec)
+        p = jnp.stack(jax.vmap(lambda x: kernel.terms(tuple(x))[3])(xs), axis=-1)
+    p = jnp.abs(p)
+    return jnp.max(p, axis=0), ts[jnp.argmax(p, axis=0)]
+
+
+def capacity(plant, reference, t_final: float) -> Capacity:
+    """The load pressure the reference needs of each actuator over [0, t_final].
+
+    Arguments:
+        plant: a `jaxhydro.Plant` (or any plant with `n_g`, `load_pressure`,
+            `supply_pressure` and `actuators.Dm`) with concrete values.
+        reference: the reference motion (`motor_state(t, n_g)`).
+        t_final: horizon, s.
+
+    Returns:
+        A `Capacity`, per joint.
+    """
+    with jax.ensure_compile_time_eval():  # concrete values, also where the caller is being traced
+        ts = jnp.linspace(0.0, float(t_final), N_TIMES)
+        needed, when = (np.asarray(a) for a in _peaks(plant, reference, ts, _kernel_spec(plant)))
+    supply = np.broadcast_to(np.asarray(plant.supply_pressure, float), needed.shape)
+    per_torque = np.asarray(plant.actuators.Dm, float) / np.asarray(plant.n_g, float)
+    return Capacity(needed, supply, when, needed * per_torque, supply * per_torque)
+
+
+def applies(plant, reference) -> bool:
+    """Whether the check can run: a hydraulic plant and a reference whose values are concrete."""
+    if not all(hasattr(plant, a) for a in ("n_g", "actuators", "load_pressure", "supply_pressure")):
+        return False
+    leaves = jax.tree_util.tree_leaves(eqx.filter((plant, reference), eqx.is_array_like))
+    return all(is_concrete(x) and np.ndim(x) <= 3 for x in leaves) and np.ndim(plant.n_g) == 1
+
+
+def check(plant, reference, t_final: float, *, context: str = "simulate") -> None:
+    """Raise where the reference needs more load pressure than some actuator's supply.
+
+    Arguments:
+        plant: the plant (concrete values; skipped where they are traced).
+        reference: the reference motion.
+        t_final: horizon, s.
+        context: the caller named in the message.
+
+    Raises:
+        ValueError: one line naming each joint short of capacity and by how much.
+    """
+    if not applies(plant, reference):
+        return
+    problems = capacity(plant, reference, t_final).problems()
+    if problems:
+        raise ValueError(
+            f"{context}: the reference asks more than the actuators can give: {problems}; use larger motors "
+            "(D_m), a higher supply pressure (Ps) or a slower or lighter motion (check_capacity=False runs anyway)"
+        )
