@@ -2,12 +2,10 @@
 
 * The notebooks (run by nbmake as tests) take their small sizes (JAXHYDRO_QUICK=1)
   unless the caller chose otherwise.
-* One host device per CPU core (unless XLA_FLAGS is set), as the CLI and the notebooks
-  start XLA, so tests run the sharded programs users run and compile the same programs
-  the notebooks do; and XLA's faster-compiling CPU code (`jaxhydro._xla`, jaxlib 0.10:
-  classic emitters, LLVM optimisation level 0): the suite is compile-bound, and its
-  wall time falls by a quarter for each (emitters 4:48 -> 3:35 on 2 cores; optimisation
-  level 4:42 -> 3:40). The programs are the same; their machine code differs, results
+* XLA as `import jaxhydro` configures it (one CPU device per core and the package's
+  flags, unless XLA_FLAGS is set), so the tests run the sharded programs users run, plus
+  LLVM's optimisation level 0 (`jaxhydro.xla_flags(fast_compile=True)`): the suite is
+  compile-bound, and its programs then compile faster; their machine code differs, results
   only by rounding. Set XLA_FLAGS (e.g. to just the device count) to test XLA's defaults.
 * One persistent XLA compilation cache for the whole run: a fresh temporary folder made
   by the pytest process and inherited (an environment variable) by the xdist workers

@@ -83,7 +83,7 @@ def _ours() -> bool:
     return "XLA_FLAGS" not in os.environ or os.environ.get("XLA_FLAGS") == os.environ.get(_MARK)
 
 
-def configure(fast_compile: bool = False) -> bool:
+def configure(fast_compile: bool | None = None) -> bool:
     """Configure XLA for jaxhydro if the user has not: see the module's docstring.
 
     Called by ``import jaxhydro``; the CLI and the test suite call it again with
@@ -92,7 +92,9 @@ def configure(fast_compile: bool = False) -> bool:
     already started.
 
     Arguments:
-        fast_compile: also LLVM's optimisation level 0 (see `xla_flags`).
+        fast_compile: also LLVM's optimisation level 0 (see `xla_flags`); None keeps the
+            flags jaxhydro set in a parent process (a test worker, a notebook's kernel),
+            else takes the defaults.
 
     Returns:
         Whether jaxhydro's settings are the ones XLA will start with.
@@ -106,8 +108,9 @@ def configure(fast_compile: bool = False) -> bool:
     if backends_initialized():
         _warn_started()
         return False
-    flags = _compiler_flags(fast_compile)
-    if flags:
+    inherited = "XLA_FLAGS" in os.environ
+    flags = _compiler_flags(bool(fast_compile))
+    if flags and (fast_compile is not None or not inherited):
         os.environ["XLA_FLAGS"] = os.environ[_MARK] = flags
     if "JAX_NUM_CPU_DEVICES" not in os.environ:
         jax.config.update("jax_num_cpu_devices", os.cpu_count() or 1)

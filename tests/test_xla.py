@@ -38,6 +38,11 @@ def test_import_configures_xla_unless_the_user_did():
     (devices, loops, flags), _ = _probe({})
     assert int(devices) == (os.cpu_count() or 1) and loops == "True"
     assert all(f in flags for f in _xla.CPU_FLAGS + _xla.SMALL_LOOP_FLAGS)
+    # a child of a process that jaxhydro configured (a test worker, a notebook's kernel)
+    # keeps its flags, fast-compile ones included, and gets one device per core too
+    fast = " ".join(_xla.xla_flags(fast_compile=True).split()[1:])
+    (devices, loops, flags), _ = _probe({"XLA_FLAGS": fast, "JAXHYDRO_XLA_FLAGS": fast})
+    assert (int(devices), loops, flags) == (os.cpu_count() or 1, "True", repr(fast))
     user = "--xla_force_host_platform_device_count=1"
     (devices, loops, flags), _ = _probe({"XLA_FLAGS": user})
     assert (devices, loops, flags) == ("1", "False", repr(user))
