@@ -151,9 +151,8 @@ class PlantKernel:
             torque, h, m = symbolic.load(self.spec).terms(self.base, q, qd, qdd)
         else:
             torque, h, m = karm.torque_terms(self.spec, self.arm, q, qd, qdd)
-        # in reverse mode T, h and M each feed several kernels of the backward pass
-        # (`s.materialize_in_gradient`; with the pressure drop below and the RK4 stage's
-        # state, `rollout.fast.rk4_period`: the 1 s gradient benchmark 61 ms instead of 89)
+        # in reverse mode T, h and M each feed several kernels of the backward pass, which
+        # read them from memory rather than recompute their chains (`s.materialize_in_gradient`)
         n = self.n_joints
         lower = [m[i][j] for i in range(n) for j in range(i + 1)]  # M is symmetric
         out = s.materialize_in_gradient((*torque, *h, *lower))

@@ -205,8 +205,8 @@ def materialize(values):
     twenty times. Passing the values through an operation XLA does not fuse into
     its consumers makes them computed once and read from memory (under vmap: one
     (k, B) array in cache, the batch last: a `custom_vmap` rule stacks them so;
-    vmap's own batching of the stack put the batch first, and the gradient at
-    batch 64 ran 1.5x slower for it). An optimization barrier would say the same,
+    vmap's own batching of the stack would put the batch first, which is slower).
+    An optimization barrier would say the same,
     but XLA's CPU pipeline removes barriers before fusion. The operation: a sum
     with zeros where XLA runs small loops as one kernel (`jaxhydro._xla.small_loops`,
     jaxhydro's default: a library call, such as Eigen's dot, would keep a loop from
@@ -223,12 +223,10 @@ def materialize_in_gradient(values):
 
     A value computed once in the forward pass serves its consumers; in reverse mode it
     also feeds the backward pass's partials, and XLA's fusion copies its chain into
-    each of those kernels too (the gradient of a 1 s rollout: twice the forward's
-    multiplies, four times in the RK4 stages' backward loop). There a value read from
+    each of those kernels too (several times the forward's multiplies). There a value read from
     memory costs less than its chain recomputed, and the same holds for the cotangents
     arriving at it (`_linear_copy`). In the forward pass the barrier costs more than it
-    saves at large batches (the 3 s rollout at batch 1,024 6 % slower), so it is left
-    out there."""
+    saves at large batches, so it is left out there."""
     values = tuple(values)
     traced = [i for i, v in enumerate(values) if not isinstance(v, numbers.Number)]
     out = list(values)
@@ -250,7 +248,7 @@ def _identity_in_gradient_jvp(primals, tangents):
 def _linear_copy(t):
     """t as t 1 + t 0, a sum over a broadcast: a reduction, which XLA does not fuse into
     its consumers, and so is its transpose, so in reverse mode the cotangent arriving
-    here is computed once too (the 3 s gradient benchmark 9 % faster, a tuning step 4 %)."""
+    here is computed once too."""
     weights = jnp.asarray([1.0, 0.0], jnp.result_type(t))
     return jnp.sum(jnp.broadcast_to(t, (2, *jnp.shape(t))) * weights.reshape((2,) + (1,) * jnp.ndim(t)), axis=0)
 
@@ -274,8 +272,8 @@ def _horner(coefficients, z):
 @jax.custom_jvp
 def sincos(x):
     """(sin x, cos x) of a traced scalar, sharing one range reduction: elementwise
-    multiply-adds that XLA vectorises, 2.9x faster than jnp.sin and jnp.cos together
-    on a CPU (float64, 4M arguments), within 1 ulp of them for joint angles (|x| < 1e5
+    multiply-adds that XLA vectorises, faster than jnp.sin and jnp.cos together
+    on a CPU, within 1 ulp of them for joint angles (|x| < 1e5
     rad); NaN and inf give NaN. Its derivative is (cos x, -sin x) of the same values."""
     n = jnp.round(x * (2 / math.pi))
     r = ((x - n * _PIO2[0]) - n * _PIO2[1]) - n * _PIO2[2]  # x - n pi/2, |r| <= pi/4

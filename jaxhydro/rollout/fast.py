@@ -44,8 +44,8 @@ _RK4_WEIGHTS = (1 / 6, 1 / 3, 1 / 3, 1 / 6)
 # what reverse mode keeps of a rematerialised step (`_run`): each RK4 stage's motor jerks
 # and the period's P_L (`rk4_period`), so that the step's recomputation runs no stage. Both
 # rematerialisations run inside loops, which keep XLA from merging the recomputation with
-# the forward pass, so they go without JAX's CSE barriers (`prevent_cse=False`; the 1 s
-# gradient benchmark, one process, alternating: 148 vs 152 ms min, compile 24 vs 27 s)
+# the forward pass, so they go without JAX's CSE barriers (`prevent_cse=False`: they would
+# only cost compile time)
 _JERK, _LOAD_PRESSURE = "rk4_stage_jerk", "rk4_load_pressure"  # `checkpoint_name`s in `rk4_period`
 _STEP_SAVES = jax.checkpoint_policies.save_only_these_names(_JERK, _LOAD_PRESSURE)
 
@@ -56,25 +56,20 @@ def rk4_period(kern: PlantKernel, x, u, h, first_terms=None):
     Given `first_terms` (= kern.terms(x), computed for the sample's checks anyway) the
     first stage reuses them and stages 2-4 run as a loop of three; without, all four
     stages run as one loop and P_L is the first stage's. Either way XLA compiles the
-    right-hand side once per loop (its fusion would otherwise duplicate work across
-    unrolled stages, and the compile time triples). The one loop holds the only copy of
-    the arm's closed form in a step, so programs compile a quarter faster, but they run
-    slower: the torque, read by P_L, its selection and the stage's rows, is materialised
-    in every stage (else its chain is copied into each: a quarter more arithmetic per
-    stage), and the loop runs four times (slow AMD VM, eighteenth session, one process,
-    alternating, medians: the forward pass 6 % slower at batch 64, 8 % at 1,024, 9 % at
-    4,096 over 3 s); so `simulate_fast` runs it only where it is differentiated.
-    Reverse mode stores each stage's carry, not its ~125 intermediates, and recomputes
-    the stage (`jax.checkpoint`, nothing saveable; a no-op without differentiation): the
-    gradient programs compile 20-30 % faster and run as fast (sixteenth session), and
-    with the sqrt(n) segments they also store 2.5x less. Where the step around it is
+    right-hand side once per loop: unrolled stages would each get a copy, and XLA's
+    fusion would duplicate work across them. The one loop holds the only copy of the
+    arm's closed form in a step, so its programs compile faster, but they run slower (the
+    torque is materialised in every stage, and the loop runs four times), so
+    `simulate_fast` runs it only where it is differentiated.
+
+    Reverse mode stores each stage's carry, not its intermediates, and recomputes the
+    stage (`jax.checkpoint`, nothing saveable; a no-op without differentiation): the
+    gradient programs compile faster and store less. Where the step around it is
     rematerialised (`_run`), reverse mode keeps each stage's motor jerks and the one loop's
     P_L (named here, saved by `_STEP_SAVES`): the rest of a stage's k is (thm', thm'') of
     its state, so the recomputed step regains every stage's input from x and the jerks by
-    a few multiply-adds and runs no stage; the stages run twice in a gradient (forward, and
-    rematerialised in their backward), not three times (twentieth session, one process,
-    alternating: the 1 s gradient benchmark 153 vs 179 ms; keeping the whole k, 3x the
-    jerks, as fast or 1-5 % slower, with 0.029 instead of 0.017 GB)."""
+    a few multiply-adds and runs no stage; the stages then run twice in a gradient
+    (forward, and rematerialised in their backward), not three times."""
     peeled = first_terms is not None
     dtype = jnp.result_type(h, x[0])
     nodes, weights = (jnp.asarray(c[peeled:], dtype) for c in (_RK4_NODES, _RK4_WEIGHTS))
@@ -119,23 +114,19 @@ def _segment_length(count: int) -> int:
 
 
 def _run(step, carry, k_start, count: int, checkpoint: bool):
-    """`count` steps from index k_start, outputs dropped. Without `checkpoint`, reverse
-    mode stores each step's carry and its RK4 stages' jerks and recomputes the rest of the
-    step (`jax.checkpoint`, `_STEP_SAVES`): ~260 B per sample and step (~140 B before the
-    jerks were kept, twentieth session) instead of the ~4.5 KB of every intermediate,
-    and the backward pass is faster for it (`python -m benchmarks tuning_step`: a tuning
-    step 0.78 s, against 1.07 s with the segments below, Intel VM, before the RK4 stages
-    were rematerialised in both schemes, `rk4_period`). With `checkpoint`: about
-    sqrt(count) rematerialised segments of about sqrt(count) steps, so reverse mode
-    stores O(sqrt(count)) states (besides one per saved block, like the records); inside
-    a segment, recomputed in the backward pass, each step is rematerialised as above, so
-    the segment stores its steps' carries, not their intermediates (AMD VM, seventeenth
-    session, one process, alternating: the 3 s gradient benchmark compiles in 21 s
-    instead of 27 s, runs as fast, 280 vs 277 ms). The
-    segments tile the count exactly where a divisor allows (1000 = 40 x 25, 3000 =
-    60 x 50); otherwise the last segment runs past the end with its extra steps masked
-    out. Either way the step is traced once: a separate remainder loop would trace it
-    twice and double the compile time."""
+    """`count` steps from index k_start, outputs dropped.
+
+    Without `checkpoint`, reverse mode stores each step's carry and its RK4 stages' jerks
+    and recomputes the rest of the step (`jax.checkpoint`, `_STEP_SAVES`): ~260 B per
+    sample and step instead of the ~4.5 KB of every intermediate, and the backward pass
+    is faster for it. With `checkpoint`: about sqrt(count) rematerialised segments of
+    about sqrt(count) steps, so reverse mode stores O(sqrt(count)) states (besides one per
+    saved block, like the records); inside a segment, recomputed in the backward pass,
+    each step is rematerialised as above, so the segment stores its steps' carries, not
+    their intermediates. The segments tile the count exactly where a divisor allows
+    (1000 = 40 x 25, 3000 = 60 x 50); otherwise the last segment runs past the end with
+    its extra steps masked out. Either way the step is traced once: a separate remainder
+    loop would trace it twice and double the compile time."""
     run = lambda c, ks: jax.lax.scan(step, c, ks)[0]
     remat = jax.checkpoint(step, policy=_STEP_SAVES, prevent_cse=False)
     if not checkpoint:
@@ -169,11 +160,8 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
     differentiated (`jax.grad`, `jax.jvp`...: a `custom_jvp` whose rule is the jvp of the
     other form), all four stages in one loop, the arm's closed form once per step, less
     for XLA to compile in each of the gradient's copies of the step. The two agree to
-    rounding (tested). The 1 s gradient benchmark (batch 64; slow AMD VM, eighteenth
-    session, separate processes): XLA 23.9 s against 37.1 s with the peeled form. Since
-    the scans' carries start batched (`utils.batched_like`), the custom rule costs the
-    trace nothing measurable against the one loop everywhere (nineteenth session, one
-    process, alternating: 6.0 / 5.1 s against 6.0 / 4.5 s)."""
+    rounding (tested). The scans' carries start batched (`utils.batched_like`), so the
+    custom rule adds nothing to the trace."""
     return _dispatch(plant, controller, reference, x0, max_error, cfg=cfg, spec=spec)
 
 
@@ -190,8 +178,7 @@ def _in_tiles(fn, args):
     """fn(*args), which under `jax.vmap` runs its batch in tiles of about
     `TILE_PER_DEVICE` samples per local device, one tile after another (`lax.map`), when
     the batch is a multiple of such tiles: each period's (B,) buffers then stay in the
-    CPU's caches (one device, batch 2,048 / 4,096 / 8,192: 712 / 603 / 563 trajectories/s
-    untiled). Tile i holds the samples i, i + n, i + 2n, ... (n tiles), so that a batch
+    CPU's caches (`python -m benchmarks throughput` at large batches). Tile i holds the samples i, i + n, i + 2n, ... (n tiles), so that a batch
     sharded in contiguous blocks over the devices is tiled without moving data. The
     rollout is traced once (`jax.make_jaxpr`); `jax.custom_batching.custom_vmap` sees the
     batch size. Only the primal of `_dispatch` is tiled: differentiation takes its
@@ -234,10 +221,8 @@ def _batched_tangents(primals, tangents):
     their cotangents over the batch in every step of the backward loop: with the batch split
     over devices, one cross-device all-reduce per step. Batched, each sample's cotangent is
     accumulated in the loop elementwise, and the batch's sum is taken once, after it (the
-    transpose of this product). The 3 s gradient benchmark's cost, batch 64 over 2 CPU
-    devices (Zen 5 VM, twenty-fourth session): 1.12 s -> 0.073 s; on one device as fast
-    as before (same process, alternating); a tuning step, whose `shard_map` had kept the
-    sums local, 4-7 % slower (per-sample accumulators instead of a sum per step)."""
+    transpose of this product): a gradient over a batch split across devices then costs
+    what it costs on one device, not a collective per step."""
     one = batched_like(jnp.ones(()), primals)
     scale = lambda t: t * one.astype(t.dtype) if jnp.issubdtype(jnp.result_type(t), jnp.inexact) else t
     return _map(scale, tangents)
@@ -271,7 +256,7 @@ def _rollout(plant, controller, reference, x0, max_error, *, cfg, spec, one_loop
         else:
             # P_L computed once (`materialize`): it feeds the checks, the statistics, the record
             # and the first RK4 stage, and XLA fused its chain (the arm's torque) into each of
-            # them (the Monte Carlo chunk: 20 % less time per period; batch 1: 5-8 %)
+            # them
             *arm_terms, p_l = kern.terms(x)
             p_l = materialize(p_l)
             x_next = period(x, u, (*arm_terms, p_l))[0] if advance else None
@@ -280,7 +265,7 @@ def _rollout(plant, controller, reference, x0, max_error, *, cfg, spec, one_loop
         err = tuple(a - b for a, b in zip(q, q_ref))
         code = sample_check(x, err, p_l, p_supply, max_error)
         # the statistics per joint as (N,) arrays: one carried buffer (and XLA kernel) per
-        # statistic, not per statistic and joint (the Monte Carlo period loop: 95 -> 79 kernels)
+        # statistic, not per statistic and joint
         alive, status, t_stop, acc = bookkeep(code, t, status, t_stop, acc, jnp.stack(err), jnp.stack(u_cmd),
                                               jnp.stack(p_l), u_max, valid)  # fmt: skip
         record = (t, x, q, q_ref, u, info.sigma, p_l)

@@ -27,7 +27,7 @@ class RK4(diffrax.AbstractERK):
 
     Like every diffrax Runge-Kutta solver it runs its stages in a checkpointed
     loop: reverse-mode gradients work, forward mode (jax.jvp) through a rollout
-    does not. (A hand-unrolled RK4 was tried: 2x the compile time, no faster.)
+    does not. (A hand-unrolled RK4 compiles slower and runs no faster.)
     """
 
     tableau: ClassVar[diffrax.ButcherTableau] = diffrax.ButcherTableau(

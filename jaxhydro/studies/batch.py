@@ -113,9 +113,8 @@ class SampleRollout(eqx.Module):
 def metrics_program(rollout: SampleRollout):
     """`values -> jax.vmap(rollout.metrics)(values)`, jitted with the rollout (nominal
     plant, controller, reference) as constants of the program, not arguments: XLA folds
-    the kernel's constants that no sample changes (a Monte Carlo chunk's program: a
-    quarter less HLO, compiled 10-15 % faster), and XLA's classic CPU emitters
-    (`_xla.compiler_options`: the chunk compiles a quarter faster and runs 12 % faster).
+    the kernel's constants that no sample changes (less HLO, a faster compile), and with
+    XLA's classic CPU emitters (`_xla.compiler_options`: faster to compile and to run).
     One per study and controller; every chunk (one shape) reuses its compilation."""
     return jax.jit(lambda values: jax.vmap(rollout.metrics)(values), compiler_options=_xla.compiler_options())
 
@@ -155,9 +154,8 @@ def compile_in_background(program, shapes: dict, devices=None):
     ...), float) placed as `run_batch` places it, then start XLA's compilation in a thread
     of its own: XLA releases the GIL while it compiles, so the caller samples the first
     chunk (and other programs compile) meanwhile. Tracing and lowering stay in the
-    caller's thread: they hold the GIL, and beside the sampling they slowed each other
-    (a Monte Carlo study's first chunk: trace and sampling 3.7 s together, 2.2 + 1.0 s
-    one after the other). Returns a function that waits for the compiled program and
+    caller's thread: they hold the GIL, and beside the sampling they slowed each other.
+    Returns a function that waits for the compiled program and
     returns it (re-raising what the compilation raised)."""
     devices = devices or jax.local_devices()
     k = next(iter(shapes.values()))[0]
