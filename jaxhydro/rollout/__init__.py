@@ -216,12 +216,14 @@ def simulate(
 def compile_ahead(runs, workers: int | None = None) -> None:
     """Compile the programs of several `simulate` calls at once, before they run.
 
-    runs: ``(plant, controller, reference, kwargs)`` per call, `kwargs` the keyword
-    arguments of `simulate` (t_final, dt, mode, ...; its defaults elsewhere). The
-    programs are compiled by `jaxhydro.utils.compile_concurrently` (`workers` threads,
-    default one per core): each is traced in turn while the last compiles, so a study
-    of a few compile-bound runs keeps every core busy. The calls that follow, with
-    arguments of the same shapes, find their programs compiled (JAX's caches).
+    Each program is traced in turn while the last compiles (`utils.compile_concurrently`),
+    so a study of a few compile-bound runs keeps every core busy. The calls that follow,
+    with arguments of the same shapes, find their programs compiled (JAX's caches).
+
+    Arguments:
+        runs: ``(plant, controller, reference, kwargs)`` per call, `kwargs` the keyword
+            arguments of `simulate` (t_final, dt, mode, ...; its defaults elsewhere).
+        workers: compile threads (default: one per core).
     """
     def lowered():
         for plant, controller, reference, kw in runs:
@@ -298,14 +300,22 @@ def _batch_size(plants) -> int:
 def simulate_batch(plants: Plant, controller, reference, t_final: float = 3.0, dt: float = 1e-3, *, mesh=None, **kw):
     """`simulate` for a batch of plants, sharded over all local devices.
 
-    plants: a `Plant` with a leading batch axis (B) on every leaf, e.g.
-    ``jax.vmap(lambda xi: jh.default_plant(payload=xi))(payloads)``. The arm's
-    geometry (joint axes and fixed rotations) must be the same for every
-    sample, so that the fast kernel applies. The batch is split over the
-    devices of `mesh` (default: a 1-D mesh over `jax.devices()`, axis 'batch';
-    padded to a multiple of the device count). Returns what
-    ``jax.vmap(lambda p: simulate(p, ...))(plants)`` returns: a `SimResult`
-    with a leading batch axis. Other keyword arguments as in `simulate`.
+    Arguments:
+        plants: a `Plant` with a leading batch axis (B) on every leaf, e.g.
+            ``jax.vmap(lambda xi: jh.default_plant(payload=xi))(payloads)``. The arm's
+            geometry (joint axes and fixed rotations) must be the same for every sample,
+            so that the fast kernel applies.
+        controller: the controller every sample runs (unbatched).
+        reference: the reference motion.
+        t_final: horizon, s.
+        dt: control period, s.
+        mesh: a `jax.sharding.Mesh` with axis 'batch' (default: a 1-D mesh over
+            `jax.devices()`); the batch is padded to a multiple of its device count.
+        **kw: other keyword arguments of `simulate`.
+
+    Returns:
+        What ``jax.vmap(lambda p: simulate(p, ...))(plants)`` returns: a `SimResult` with a
+        leading batch axis; `status` is per sample (a failed sample is never averaged in).
     """
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 

@@ -94,11 +94,19 @@ def chattering(u_high_frequency, u_total_variation, u_max):
 
 
 class SimResult(eqx.Module):
-    """A rollout. S saved samples, N joints.
+    """What `simulate` returns: S saved samples of N joints (a leading batch axis under vmap).
 
-    t (S,) s; x (S, 3N) state; q, q_ref, error = q - q_ref (S, N) rad;
-    u (S, N) V applied (after the valve limit); sigma (S, N); load_pressure (S, N) Pa;
-    status () int (see `Status`); t_stop () s; summary: `Summary`.
+    Attributes:
+        t: (S,) sample times, s.
+        x: (S, 3N) motor state [thm, thm', thm''] per joint.
+        q: (S, N) joint angles, rad.
+        q_ref: (S, N) reference angles, rad.
+        u: (S, N) applied valve input (after the limit U_max), V.
+        sigma: (S, N) sliding variable (zero for controllers without one).
+        load_pressure: (S, N) P_L, Pa.
+        status: a `Status` code: 0 finished, else why the run stopped.
+        t_stop: the time of the first failing sample, s (t_final for a finished run).
+        summary: the `Summary` of every sample up to t_stop, saved or not.
     """
 
     t: Float[Array, " s"]
@@ -114,10 +122,12 @@ class SimResult(eqx.Module):
 
     @property
     def error(self):
+        """q - q_ref, (S, N) rad."""
         return self.q - self.q_ref
 
     @property
     def ok(self):
+        """True where the run finished."""
         return self.status == Status.FINISHED
 
     @property
