@@ -51,3 +51,23 @@ def backends_initialized() -> bool:
     bridge = getattr(getattr(jax, "_src", None), "xla_bridge", None)
     probe = getattr(bridge, "backends_are_initialized", None)
     return False if probe is None else bool(probe())
+
+
+def dce_jaxpr(jaxpr):
+    """The jaxpr with the equations none of its outputs needs removed (what XLA would keep),
+    for tests that inspect a program's structure.
+
+    Uses `jax._src.interpreters.partial_eval.dce_jaxpr`.
+
+    Arguments:
+        jaxpr: a `jax.extend.core.Jaxpr` (`jax.make_jaxpr(f)(...).jaxpr`).
+
+    Returns:
+        The pruned jaxpr, or None where JAX no longer offers the pass.
+    """
+    try:
+        from jax._src.interpreters import partial_eval
+    except ImportError:
+        return None
+    dce = getattr(partial_eval, "dce_jaxpr", None)
+    return None if dce is None else dce(jaxpr, [True] * len(jaxpr.outvars))[0]

@@ -177,10 +177,12 @@ def test_gradient_matches_central_differences(plant10):
 def test_shared_gains_cotangents_are_summed_over_the_batch_after_the_loop(plant0, pismc):
     """Reverse mode through a vmapped rollout of gains shared by the batch: each sample's
     cotangent of the gains is accumulated in the time loop and the batch's sum is taken after
-    it (`rollout.fast._batched_tangents`), so no backward loop sums over the batch; per step,
-    with the batch split over devices, that sum was an all-reduce per step (the 3 s gradient
-    benchmark sharded over 2 CPU devices: 1.12 s, against 0.07 s)."""
-    dce = pytest.importorskip("jax._src.interpreters.partial_eval").dce_jaxpr  # what XLA keeps
+    it (`rollout.fast._batched_tangents`), so no backward loop sums over the batch: with the
+    batch split over devices, such a sum would be an all-reduce per step."""
+    from jaxhydro._compat import dce_jaxpr  # what XLA keeps
+
+    if dce_jaxpr(jax.make_jaxpr(jnp.sin)(1.0).jaxpr) is None:
+        pytest.skip("this JAX has no dead-code elimination of jaxprs")
     batch = 7  # no other axis of the program has 7 entries
     xs = jnp.linspace(0.0, 10.0, batch)
 
@@ -198,7 +200,7 @@ def test_shared_gains_cotangents_are_summed_over_the_batch_after_the_loop(plant0
 
     for checkpoint in (False, True):
         jaxpr = jax.make_jaxpr(eqx.filter_grad(lambda c: cost(c, checkpoint)))(pismc).jaxpr
-        sums = list(batch_sums(dce(jaxpr, [True] * len(jaxpr.outvars))[0]))
+        sums = list(batch_sums(dce_jaxpr(jaxpr)))
         assert not sums, f"checkpoint={checkpoint}: {len(sums)} sums over the batch in the backward loops"
 
 

@@ -91,3 +91,10 @@ def test_compat_under_jit_and_unwrap():
 def test_compat_backends_initialized():
     jnp.zeros(1).block_until_ready()
     assert _compat.backends_initialized()
+
+
+def test_compat_dce_jaxpr_removes_dead_equations():
+    jaxpr = jax.make_jaxpr(lambda x: (jnp.cos(x), jnp.sin(x))[1])(1.0).jaxpr
+    pruned = _compat.dce_jaxpr(jaxpr)
+    assert pruned is not None, "jaxhydro._compat.dce_jaxpr: this JAX no longer offers the pass"
+    assert [e.primitive.name for e in pruned.eqns] == ["sin"] and len(jaxpr.eqns) == 2
