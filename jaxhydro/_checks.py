@@ -9,6 +9,9 @@ Every error names the parameter and the allowed range.
 
 from __future__ import annotations
 
+import os
+import pathlib
+
 import jax
 import numpy as np
 
@@ -85,3 +88,38 @@ def check_psd(name: str, x, tol: float = 1e-12) -> None:
         raise ValueError(
             f"{name} must be positive semi-definite (eigenvalues >= 0), got eigenvalues {eig}"
         )
+
+
+def output_folder_problem(path) -> str | None:
+    """Why `path` cannot be an output folder, in a few words, or None where it can: it must
+    be a writable folder, or not exist yet below a writable folder (it is then created).
+
+    Arguments:
+        path: the folder (str or path-like).
+
+    Returns:
+        None, or the reason ("notes.txt is a file, not a folder").
+    """
+    p = pathlib.Path(path)
+    try:
+        if p.exists():
+            if not p.is_dir():
+                return "it is a file, not a folder"
+            return None if os.access(p, os.W_OK | os.X_OK) else "the folder is not writable"
+        parent = next(a for a in p.parents if a.exists())  # the nearest that exists ('.' or '/' at last)
+    except OSError as exc:
+        return f"cannot be inspected ({exc.strerror})"
+    if not parent.is_dir():
+        return f"{parent} is a file, not a folder"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"cannot be created: {parent} is not writable"
+    return None
+
+
+def check_output_folder(path, name: str = "out") -> pathlib.Path:
+    """Raise ValueError, one line naming `name` and the reason, unless `path` can be an
+    output folder (`output_folder_problem`); returns it as a path. Called before any work."""
+    why = output_folder_problem(path)
+    if why:
+        raise ValueError(f"{name} {str(path)!r}: {why}")
+    return pathlib.Path(path)

@@ -16,12 +16,12 @@ from __future__ import annotations
 
 import concurrent.futures
 import json
-import pathlib
 import time
 
 import numpy as np
 
 from . import design, metrics, plotting
+from ._checks import check_output_folder
 from .ijc import IJC
 from .pismc import PISMC
 from .plant import default_plant
@@ -63,12 +63,12 @@ def _figures(out, runs, plant):
     """Figures 1-5 from the closed-loop runs (name -> one result per payload)."""
     at = lambda name, i: runs[name][i]
     plotting.tracking({"PISMC": at("PISMC", 0), "IJC": at("IJC", 0)}, out / "fig1_tracking.png",
-                      "Fig. 1: joint tracking, payload 0 kg (PISMC and IJC on the reference)")
+                      "Fig. 1: joint tracking, payload 0 kg (the errors, too small to see here: Figs. 2-3)")
     plotting.errors({"PISMC": at("PISMC", 0), "IJC": at("IJC", 0)}, out / "fig2_error_0kg.png",
                     "Fig. 2: tracking error, payload 0 kg")
     plotting.errors({"PISMC": at("PISMC", 1), "IJC": at("IJC", 1)}, out / "fig3_error_10kg.png",
                     "Fig. 3: tracking error, payload 10 kg")
-    plotting.inputs_and_pressures(
+    plotting.inputs_and_pressures(  # a colour per controller, a line style per payload
         {f"{c} {xi:.0f} kg": at(c, i) for c in ("PISMC", "IJC") for i, xi in enumerate(PAYLOADS)},
         out / "fig4_inputs_pressures.png", "Valve inputs and load pressures, 0 and 10 kg",
         u_max=float(plant.u_max), p_supply=float(plant.actuators.Ps[0]),
@@ -83,26 +83,122 @@ def _figures(out, runs, plant):
     )  # fmt: skip
 
 
-def run(out_dir="reproduce_out", log=print, gains: dict | None = None) -> dict:
-    """Run the study, write figures and JSON into out_dir, return the report dict.
-
-    gains: {"pismc": {...}, "ijc": {...}} gains files' contents (`jaxhydro tune`); left
-    out, the defaults of docs/model.md 5-6. The unit-vector run uses PISMC's poles and gammas.
-    """
-    gains = gains or {}
-    check_gains(gains)
-    kw = {c: {k: v for k, v in gains.get(c, {}).items() if k != "controller"} for c in ("pismc", "ijc")}
-    out = pathlib.Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    start = time.perf_counter()
-    ref = CycloidalReference(**PAPER_MOTION)
-    plant = default_plant(payload=0.0)
-    ctrls = {
+def _design(plant, ref, kw) -> dict:
+    """The study's controllers: PISMC and IJC, and PISMC with the unit-vector switching."""
+    return {
         "PISMC": PISMC.design(plant, ref, **kw["pismc"]),
         "IJC": IJC.design(plant, ref, **kw["ijc"]),
         "PISMC unit-vector": PISMC.design(plant, ref, switching="unit",
                                           **{k: v for k, v in kw["pismc"].items() if k != "delta"}),
+    }  # fmt: skip
+
+
+def _summary(r) -> dict:
+    return dict(status=Status.describe(r.status), rms_error_rad=_f(r.summary.rms_error),
+                max_error_rad=_f(r.summary.max_error), saturated_fraction=_f(r.summary.saturated_fraction),
+                u_total_variation=_f(r.summary.u_total_variation),
+                peak_load_pressure_pa=_f(r.summary.peak_load_pressure))  # fmt: skip
+
+
+def _checks(runs, gap, ps) -> dict:
+    """The study's bars, name -> passed."""
+    rms = lambda name, i: np.asarray(runs[name][i].summary.rms_error)
+    maxe = lambda name, i: np.asarray(runs[name][i].summary.max_error)
+    return {
+        "PISMC rms error <= IJC/10 on every joint, 0 and 10 kg": bool(
+            all(np.all(rms("PISMC", i) <= rms("IJC", i) / 10) for i in range(2))
+        ),
+        "PISMC max error < 1e-3 rad, 0 and 10 kg": bool(all(np.all(maxe("PISMC", i) < 1e-3) for i in range(2))),
+        "PISMC |P_L| < Ps and no valve saturation": bool(
+            all(
+                np.all(np.asarray(runs["PISMC"][i].summary.peak_load_pressure) < ps)
+                and np.all(np.asarray(runs["PISMC"][i].summary.saturated_fraction) == 0)
+                for i in range(2)
+            )
+        ),
+        "all default runs finished": bool(all(int(r.status) == Status.FINISHED for rs in runs.values() for r in rs)),
+        # the zero-order hold moves the arm by O(dt) (3e-5 rad at 10 kg, halving with dt;
+        # tests/test_rollout.py): small against the tracking error it is part of
+        "sampled vs continuous < 10 % of PISMC's max error, 0 and 10 kg": bool(
+            all(g < 0.1 * float(np.max(maxe("PISMC", i))) for i, g in enumerate(gap))
+        ),
     }
+
+
+def _report(kw, runs, bounds, worst, g_cert, g_paper, hitting, gap, checks) -> dict:
+    """report.json, but for its "seconds"."""
+    rms = lambda name, i: np.asarray(runs[name][i].summary.rms_error)
+    return dict(
+        setup=dict(motion=PAPER_MOTION, t_final_s=T_FINAL, dt_s=DT, payloads_kg=list(PAYLOADS),
+                   pismc=kw["pismc"] or dict(poles=[-80, -100, -120], gammas=[1e3, 1e5, 1e5], delta=2e4),
+                   ijc=kw["ijc"] or dict(poles=[-70, -87.5, -105])),
+        runs={name: {f"{xi:.0f}kg": _summary(runs[name][i]) for i, xi in enumerate(PAYLOADS)} for name in runs},
+        ratio_ijc_over_pismc_rms={f"{xi:.0f}kg": _f(rms("IJC", i) / rms("PISMC", i)) for i, xi in enumerate(PAYLOADS)},
+        chattering_total_variation_v={
+            f"{xi:.0f}kg": dict(boundary_layer=_tv(runs, "PISMC", i), unit_vector=_tv(runs, "PISMC unit-vector", i))
+            for i, xi in enumerate(PAYLOADS)
+        },
+        bounds=dict(
+            payloads_kg=_f(bounds.payloads), alpha=_f(bounds.alpha_per_payload), beta=_f(bounds.beta_per_payload),
+            mu_closed_loop_signs=_f(bounds.mu_per_payload), mu_worst_sign_pattern=_f(worst.mu_per_payload),
+            kappa_CB=float(bounds.kappa),
+        ),
+        certified_gammas=dict(mu_based=_f(g_cert), paper_1_plus_beta=_f(g_paper), working=[1e3, 1e5, 1e5]),
+        hitting_condition={
+            name: {f"{xi:.0f}kg": dict(samples=int(h.n_samples), outside_boundary_layer=int(h.n_outside),
+                                        fraction_held_outside=float(h.fraction_held))
+                   for xi, h in zip(PAYLOADS, hs)}
+            for name, hs in hitting.items()
+        },  # fmt: skip
+        sampled_vs_continuous_max_rad={f"{xi:.0f}kg": g for xi, g in zip(PAYLOADS, gap)},
+        checks=checks,
+    )
+
+
+def _log_results(log, rows, report, bounds, worst, runs, out) -> None:
+    g_cert, g_paper = report["certified_gammas"]["mu_based"], report["certified_gammas"]["paper_1_plus_beta"]
+    gap = list(report["sampled_vs_continuous_max_rad"].values())
+    log("")
+    log(metrics.format_table(rows))
+    log("")
+    log(f"alpha = {float(bounds.alpha):.3g}, beta = {float(bounds.beta):.3g}, kappa(C B_bar) = {float(bounds.kappa):.3g}")
+    log("mu (closed-loop signs) per payload 0..10 kg: " + " ".join(f"{m:.3g}" for m in _f(bounds.mu_per_payload)))
+    log(f"mu over all sign patterns: min {float(worst.mu):.3g}")
+    log("certified gammas (mu-based): " + ", ".join(f"{g:.3g}" for g in g_cert)
+        + "  | paper's (1+beta) form: " + ", ".join(f"{g:.3g}" for g in g_paper)
+        + "  | working: 1e3, 1e5, 1e5")  # fmt: skip
+    for i, xi in enumerate(PAYLOADS):
+        r = runs["PISMC certified"][i]
+        log(f"  certified run at {xi:.0f} kg: saturated {100 * float(np.mean(r.summary.saturated_fraction)):.1f} % "
+            f"of samples, max error {float(np.max(r.summary.max_error)):.3g} rad, "
+            f"TV(U) {float(np.sum(r.summary.u_total_variation)):.3g} V")  # fmt: skip
+    log("sampled vs continuous loop, max |dq|: " + ", ".join(f"{xi:.0f} kg {g:.3g} rad" for xi, g in zip(PAYLOADS, gap)))
+    for name, ok in report["checks"].items():
+        log(f"  [{'pass' if ok else 'FAIL'}] {name}")
+    log(f"wrote {out}/ (figures, metrics.json, report.json) in {report['seconds']['total']:.1f} s")
+
+
+def run(out_dir="reproduce_out", log=print, gains: dict | None = None) -> dict:
+    """Run the study, write figures and JSON into out_dir, return the report dict.
+
+    Arguments:
+        out_dir: the output folder (created; checked before anything runs).
+        log: where the progress and the results' table go (a function of one string).
+        gains: {"pismc": {...}, "ijc": {...}} gains files' contents (`jaxhydro tune`); left
+            out, the defaults of docs/model.md 5-6. The unit-vector run uses PISMC's poles and gammas.
+
+    Returns:
+        The report (as written to report.json).
+    """
+    gains = gains or {}
+    check_gains(gains)
+    out = check_output_folder(out_dir, "out_dir")
+    kw = {c: {k: v for k, v in gains.get(c, {}).items() if k != "controller"} for c in ("pismc", "ijc")}
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    ref = CycloidalReference(**PAPER_MOTION)
+    plant = default_plant(payload=0.0)
+    ctrls = _design(plant, ref, kw)
     log("jaxhydro reproduce: default 3-DOF arm, paper motion, 1 kHz sampled loop, RK4 plant steps")
     sampled, continuous = dict(t_final=T_FINAL, dt=DT), dict(t_final=T_FINAL, dt=DT, **CONTINUOUS)
     first = plant.with_payload(PAYLOADS[0])  # as _batched passes it
@@ -111,7 +207,7 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None) -> dict:
     runs = {name: _batched(plant, c, ref, PAYLOADS) for name, c in ctrls.items()}
     log(f"  closed-loop runs done ({time.perf_counter() - start:.1f} s)")
     # the figures drawn on a thread of their own meanwhile: the analysis below is mostly XLA's
-    # compiling and running, which releases Python's lock (analysis and figures 12.4 -> 10.0 s)
+    # compiling and running, which releases Python's lock
     figures = concurrent.futures.ThreadPoolExecutor(max_workers=1)
     drawn = figures.submit(_figures, out, dict(runs), plant)
     figures.shutdown(wait=False)
@@ -138,84 +234,10 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None) -> dict:
     elapsed_runs = time.perf_counter() - start
     drawn.result()  # (re-raises what drawing raised)
 
-    def rms(name, i):
-        return np.asarray(runs[name][i].summary.rms_error)
-
-    def maxe(name, i):
-        return np.asarray(runs[name][i].summary.max_error)
-
-    def summary(name, i):
-        r = runs[name][i]
-        return dict(status=Status.describe(r.status), rms_error_rad=_f(r.summary.rms_error),
-                    max_error_rad=_f(r.summary.max_error), saturated_fraction=_f(r.summary.saturated_fraction),
-                    u_total_variation=_f(r.summary.u_total_variation),
-                    peak_load_pressure_pa=_f(r.summary.peak_load_pressure))  # fmt: skip
-
-    ps = float(plant.actuators.Ps[0])
-    checks = {
-        "PISMC rms error <= IJC/10 on every joint, 0 and 10 kg": bool(
-            all(np.all(rms("PISMC", i) <= rms("IJC", i) / 10) for i in range(2))
-        ),
-        "PISMC max error < 1e-3 rad, 0 and 10 kg": bool(all(np.all(maxe("PISMC", i) < 1e-3) for i in range(2))),
-        "PISMC |P_L| < Ps and no valve saturation": bool(
-            all(
-                np.all(np.asarray(runs["PISMC"][i].summary.peak_load_pressure) < ps)
-                and np.all(np.asarray(runs["PISMC"][i].summary.saturated_fraction) == 0)
-                for i in range(2)
-            )
-        ),
-        "all default runs finished": bool(all(int(r.status) == Status.FINISHED for rs in runs.values() for r in rs)),
-        # the zero-order hold moves the arm by O(dt) (3e-5 rad at 10 kg, halving with dt;
-        # tests/test_rollout.py): small against the tracking error it is part of
-        "sampled vs continuous < 10 % of PISMC's max error, 0 and 10 kg": bool(
-            all(g < 0.1 * float(np.max(maxe("PISMC", i))) for i, g in enumerate(gap))
-        ),
-    }
-    report = dict(
-        setup=dict(motion=PAPER_MOTION, t_final_s=T_FINAL, dt_s=DT, payloads_kg=list(PAYLOADS),
-                   pismc=kw["pismc"] or dict(poles=[-80, -100, -120], gammas=[1e3, 1e5, 1e5], delta=2e4),
-                   ijc=kw["ijc"] or dict(poles=[-70, -87.5, -105])),
-        runs={name: {f"{xi:.0f}kg": summary(name, i) for i, xi in enumerate(PAYLOADS)} for name in runs},
-        ratio_ijc_over_pismc_rms={f"{xi:.0f}kg": _f(rms("IJC", i) / rms("PISMC", i)) for i, xi in enumerate(PAYLOADS)},
-        chattering_total_variation_v={
-            f"{xi:.0f}kg": dict(boundary_layer=_tv(runs, "PISMC", i), unit_vector=_tv(runs, "PISMC unit-vector", i))
-            for i, xi in enumerate(PAYLOADS)
-        },
-        bounds=dict(
-            payloads_kg=_f(bounds.payloads), alpha=_f(bounds.alpha_per_payload), beta=_f(bounds.beta_per_payload),
-            mu_closed_loop_signs=_f(bounds.mu_per_payload), mu_worst_sign_pattern=_f(worst.mu_per_payload),
-            kappa_CB=float(bounds.kappa),
-        ),
-        certified_gammas=dict(mu_based=_f(g_cert), paper_1_plus_beta=_f(g_paper), working=[1e3, 1e5, 1e5]),
-        hitting_condition={
-            name: {f"{xi:.0f}kg": dict(samples=int(h.n_samples), outside_boundary_layer=int(h.n_outside),
-                                        fraction_held_outside=float(h.fraction_held))
-                   for xi, h in zip(PAYLOADS, hs)}
-            for name, hs in hitting.items()
-        },  # fmt: skip
-        sampled_vs_continuous_max_rad={f"{xi:.0f}kg": g for xi, g in zip(PAYLOADS, gap)},
-        checks=checks,
-        seconds=dict(runs_and_analysis=elapsed_runs, total=time.perf_counter() - start),
-    )
+    checks = _checks(runs, gap, float(plant.actuators.Ps[0]))
+    report = _report(kw, runs, bounds, worst, g_cert, g_paper, hitting, gap, checks)
+    report["seconds"] = dict(runs_and_analysis=elapsed_runs, total=time.perf_counter() - start)
     (out / "metrics.json").write_text(json.dumps(rows, indent=1))
     (out / "report.json").write_text(json.dumps(report, indent=1))
-
-    log("")
-    log(metrics.format_table(rows))
-    log("")
-    log(f"alpha = {float(bounds.alpha):.3g}, beta = {float(bounds.beta):.3g}, kappa(C B_bar) = {float(bounds.kappa):.3g}")
-    log("mu (closed-loop signs) per payload 0..10 kg: " + " ".join(f"{m:.3g}" for m in _f(bounds.mu_per_payload)))
-    log(f"mu over all sign patterns: min {float(worst.mu):.3g}")
-    log("certified gammas (mu-based): " + ", ".join(f"{g:.3g}" for g in _f(g_cert))
-        + "  | paper's (1+beta) form: " + ", ".join(f"{g:.3g}" for g in _f(g_paper))
-        + "  | working: 1e3, 1e5, 1e5")  # fmt: skip
-    for i, xi in enumerate(PAYLOADS):
-        r = runs["PISMC certified"][i]
-        log(f"  certified run at {xi:.0f} kg: saturated {100 * float(np.mean(r.summary.saturated_fraction)):.1f} % "
-            f"of samples, max error {float(np.max(r.summary.max_error)):.3g} rad, "
-            f"TV(U) {float(np.sum(r.summary.u_total_variation)):.3g} V")  # fmt: skip
-    log("sampled vs continuous loop, max |dq|: " + ", ".join(f"{xi:.0f} kg {g:.3g} rad" for xi, g in zip(PAYLOADS, gap)))
-    for name, ok in checks.items():
-        log(f"  [{'pass' if ok else 'FAIL'}] {name}")
-    log(f"wrote {out}/ (figures, metrics.json, report.json) in {report['seconds']['total']:.1f} s")
+    _log_results(log, rows, report, bounds, worst, runs, out)
     return report

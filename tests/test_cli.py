@@ -1,5 +1,6 @@
 """The command line: help for every verb, bad input refused before anything compiles."""
 
+import os
 import pathlib
 
 import numpy as np
@@ -24,7 +25,28 @@ def test_with_payload_checks_concrete_values(plant0):
     assert float(plant0.with_payload(2.5).arm.payload) == 2.5
 
 
-@pytest.mark.parametrize("verb", ["reproduce", "montecarlo"])
+def _refused(argv, capsys) -> str:
+    """Run the command line, which must refuse `argv` with exit status 2 and one line on
+    stderr (argparse's refusals exit through SystemExit, the verbs' return 2); that line."""
+    try:
+        code = cli.main(argv)
+    except SystemExit as exc:
+        code = exc.code
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert err.count("\n") == 1 and err.endswith("\n"), err
+    return err
+
+
+def test_the_top_level_help_lists_every_verb(capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["--help"])
+    assert exc.value.code == 0
+    text = capsys.readouterr().out
+    assert all(verb in text for verb in ("reproduce", "montecarlo", "tune", "bench"))
+
+
+@pytest.mark.parametrize("verb", ["reproduce", "montecarlo", "tune"])
 def test_every_flag_is_explained(verb, capsys):
     with pytest.raises(SystemExit) as exc:
         cli.main([verb, "--help"])
@@ -36,6 +58,62 @@ def test_every_flag_is_explained(verb, capsys):
         if action.option_strings and action.dest != "help":
             assert action.help, f"{verb} {action.option_strings} has no help"
             assert action.option_strings[0] in text
+    # the help says what an option does, not how the code came to be
+    for word in ("session", "committed", " VM", "phase"):
+        assert word not in " ".join(text.split()), f"{verb} --help: {word!r}"
+
+
+@pytest.mark.parametrize("verb", ["reproduce", "montecarlo", "tune"])
+def test_out_under_a_file_is_refused_in_one_line_before_any_work(verb, capsys, monkeypatch, tmp_path):
+    """`--out` is checked by the shared options, before the verb runs: the verb is never called."""
+    verb_module = getattr(cli, verb)
+
+    def must_not_run(args):
+        raise AssertionError(f"jaxhydro {verb} started with a bad --out")
+
+    monkeypatch.setattr(verb_module, "run", must_not_run)
+    afile = tmp_path / "afile"
+    afile.write_text("not a folder")
+    err = _refused([verb, "--out", str(afile / "sub")], capsys)
+    assert err == f"jaxhydro {verb}: --out {afile / 'sub'}: {afile} is a file, not a folder\n"
+    err = _refused([verb, "--out", str(afile)], capsys)
+    assert err == f"jaxhydro {verb}: --out {afile}: it is a file, not a folder\n"
+    if os.geteuid() != 0:  # root writes anywhere
+        locked = tmp_path / "locked"
+        locked.mkdir(mode=0o500)
+        assert "is not writable" in _refused([verb, "--out", str(locked / "sub")], capsys)
+
+
+def test_library_writers_check_their_folder_first(tmp_path):
+    from jaxhydro import reproduce
+
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    with pytest.raises(ValueError, match=r"^out_dir '.*afile/sub': .*afile is a file, not a folder$"):
+        reproduce.run(afile / "sub", log=lambda *_: None)
+
+
+@pytest.mark.parametrize(
+    "verb, args, match",
+    [
+        ("montecarlo", ["--samples", "0"], "argument --samples: must be an integer >= 1, got 0"),
+        ("montecarlo", ["--chunk", "x"], "argument --chunk: must be an integer >= 1, got 'x'"),
+        ("montecarlo", ["--seed", "-1"], "argument --seed: must be an integer >= 0, got -1"),
+        ("montecarlo", ["--t-final", "-1"], "argument --t-final: must be a finite number > 0 s, got -1"),
+        ("montecarlo", ["--dt", "nan"], "argument --dt: must be a finite number > 0 s, got nan"),
+        ("tune", ["--t-final", "inf"], "argument --t-final: must be a finite number > 0 s, got inf"),
+        ("tune", ["--seed", "1.5"], "argument --seed: must be an integer >= 0, got '1.5'"),
+        ("tune", ["--uncertainty", "no_such_file.json"], "argument --uncertainty: uncertainty file"),
+        ("reproduce", ["--gains", "no_such_gains.json"], "argument --gains: gains file 'no_such_gains.json' does"),
+    ],
+)
+def test_a_shared_option_refuses_a_bad_value_with_its_range(verb, args, match, capsys, tmp_path):
+    assert match in _refused([verb, "--out", str(tmp_path / "o")] + args, capsys)
+    assert not (tmp_path / "o").exists()
+
+
+def test_pole_cap_takes_inf_for_no_cap():
+    assert cli.build_parser().parse_args(["tune", "--pole-cap", "inf"]).pole_cap == float("inf")
 
 
 def test_bench_help_reaches_the_suite_and_outside_a_clone_says_how(capsys, monkeypatch, tmp_path):
@@ -52,21 +130,24 @@ def test_bench_help_reaches_the_suite_and_outside_a_clone_says_how(capsys, monke
 @pytest.mark.parametrize(
     "args, match",
     [
-        (["--samples", "0"], "n_samples must be an integer >= 1"),
-        (["--controllers", "pismc,pid"], "unknown controller 'pid'"),
+        (["--samples", "0"], "argument --samples: must be an integer >= 1, got 0"),
+        (["--controllers", "pismc,pid"], "argument --controllers: unknown controller 'pid'"),
+        (["--gradient-for", "pidd"], "argument --gradient-for: unknown controller 'pidd'"),
         (["--uncertainty", '{"mass": {"dist": "uniform", "low": 0, "high": 1}}'], "unknown plant parameter 'mass'"),
         (["--uncertainty", '{"payload": {"dist": "uniform", "low": 3, "high": 1}}'], "low must be < high"),
         (["--uncertainty", "no_such_file.json"], "does not exist"),
         (["--gains", "no_such_gains.json"], "does not exist"),
         (["--chunk", "100000000"], "chunk=100000000 needs about"),
-        (["--worst-case-steps", "0"], "steps must be an integer >= 1"),
-        (["--worst-case-vertices", "-1"], "vertices must be an integer >= 0"),
-        (["--learning-rate", "0"], "learning_rate must be > 0"),
+        (["--worst-case-steps", "0"], "argument --worst-case-steps: must be an integer >= 1, got 0"),
+        (["--worst-case-vertices", "-1"], "argument --worst-case-vertices: must be an integer >= 0, got -1"),
+        (["--learning-rate", "0"], "argument --learning-rate: must be a finite number > 0, got 0"),
+        (["--envelope-every", "0"], "argument --envelope-every: must be an integer >= 1, got 0"),
+        (["--num-processes", "2"], "--num-processes > 1 needs --coordinator HOST:PORT"),
+        (["--controllers", "none"], "--controllers must name at least one controller"),
     ],
 )
 def test_montecarlo_bad_input_is_named(args, match, capsys, tmp_path):
-    assert cli.main(["montecarlo", "--out", str(tmp_path / "mc"), "--quiet"] + args) == 2
-    assert match in capsys.readouterr().err
+    assert match in _refused(["montecarlo", "--out", str(tmp_path / "mc"), "--quiet"] + args, capsys)
     assert not (tmp_path / "mc" / "chunks").exists() or not any((tmp_path / "mc" / "chunks").iterdir())
 
 
@@ -75,37 +156,40 @@ def test_reproduce_refuses_scheduled_gains_before_it_runs(tmp_path, capsys):
     g.write_text('{"controller": "pismc", "knots": [0, 3], "delta": [2e4, 3e4]}')
     ref = jh.CycloidalReference(**PAPER_MOTION)
     assert gains.design("pismc", jh.default_plant(), ref, gains.load(g)).knots.shape == (2,)  # a valid file
-    assert cli.main(["reproduce", "--gains", str(g), "--out", str(tmp_path / "r")]) == 2
-    assert "the pismc gains are scheduled" in capsys.readouterr().err
+    assert "the pismc gains are scheduled" in _refused(["reproduce", "--gains", str(g), "--out", str(tmp_path / "r")],
+                                                       capsys)  # fmt: skip
     assert not (tmp_path / "r").exists()
 
 
 def test_gains_file_for_a_controller_not_run(tmp_path, capsys):
     g = tmp_path / "gains.json"
     g.write_text('{"controller": "ijc", "poles": [-70, -87.5, -105]}')
-    assert cli.main(["montecarlo", "--controllers", "pismc", "--gains", str(g), "--out", str(tmp_path / "o")]) == 2
-    assert "--gains given for ['ijc']" in capsys.readouterr().err
+    err = _refused(["montecarlo", "--controllers", "pismc", "--gains", str(g), "--out", str(tmp_path / "o")], capsys)
+    assert "--gains given for ['ijc']" in err
     assert gains.load(g)["controller"] == "ijc"  # the file itself is valid: the refusal is about the pairing
 
 
 @pytest.mark.parametrize(
     "args, match",
     [
-        (["--steps", "0"], "--steps must be >= 1"),
-        (["--batch", "0"], "--batch must be >= 1"),
-        (["--learning-rate", "0"], "--learning-rate must be > 0"),
-        (["--alpha", "1.5"], "alpha must be in (0, 1]"),
-        (["--vertices", "-1"], "--vertices must be >= 0"),
-        (["--max-step", "0"], "--max-step must be > 0"),
-        (["--smoothing", "1.5"], "--smoothing must be in [0, 1)"),
-        (["--margin-cap", "0"], "--margin-cap must be a positive finite number"),
-        (["--pressure-cap", "1.2"], "--pressure-cap must be in (0, 1]"),
-        (["--pole-cap", "0"], "--pole-cap must be > 0 rad/s"),
-        (["--controller", "pid"], "--controller must be one of"),
+        (["--steps", "0"], "argument --steps: must be an integer >= 1, got 0"),
+        (["--batch", "0"], "argument --batch: must be an integer >= 1, got 0"),
+        (["--holdout", "0"], "argument --holdout: must be an integer >= 1, got 0"),
+        (["--learning-rate", "0"], "argument --learning-rate: must be a finite number > 0, got 0"),
+        (["--alpha", "1.5"], "argument --alpha: must be a finite number in (0, 1], got 1.5"),
+        (["--vertices", "-1"], "argument --vertices: must be an integer >= 0, got -1"),
+        (["--tail", "-1"], "argument --tail: must be an integer >= 0, got -1"),
+        (["--max-step", "0"], "argument --max-step: must be a finite number > 0, got 0"),
+        (["--smoothing", "1.5"], "argument --smoothing: must be a finite number in [0, 1), got 1.5"),
+        (["--margin-cap", "inf"], "argument --margin-cap: must be a finite number > 0, got inf"),
+        (["--pressure-cap", "1.2"], "argument --pressure-cap: must be a finite number in (0, 1], got 1.2"),
+        (["--pole-cap", "0"], "argument --pole-cap: must be a number > 0, got 0"),
+        (["--controller", "pid"], "argument --controller: unknown controller 'pid'; choose from ['ijc', 'pismc']"),
         (["--gains", "IJC"], "--gains is for 'ijc', not --controller 'pismc'"),
         (["--gains", "RHP"], "poles must be real and negative (rad/s)"),
-        (["--schedule", "1"], "--schedule must be 0 (fixed gains) or a number of knots >= 2"),
-        (["--roughness", "-1"], "--roughness must be a finite number >= 0"),
+        (["--schedule", "1"], "argument --schedule: must be 0 (fixed gains) or a number of knots >= 2, got 1"),
+        (["--roughness", "-1"], "argument --roughness: must be a finite number >= 0, got -1"),
+        (["--tail", "4", "--reduce", "mean"], "--tail needs --reduce cvar"),
         (["--gains", "SCHED", "--schedule", "3"], "already scheduled"),
     ],
 )
@@ -114,8 +198,7 @@ def test_tune_bad_input_is_named_before_anything_compiles(args, match, capsys, t
     (tmp_path / "RHP").write_text('{"controller": "pismc", "poles": [-80, -100, 5]}')
     (tmp_path / "SCHED").write_text('{"controller": "pismc", "knots": [0, 3], "delta": [2e4, 3e4]}')
     args = [str(tmp_path / a) if a in ("IJC", "RHP", "SCHED") else a for a in args]
-    assert cli.main(["tune", "--out", str(tmp_path / "t"), "--quiet"] + args) == 2
-    assert match in capsys.readouterr().err
+    assert match in _refused(["tune", "--out", str(tmp_path / "t"), "--quiet"] + args, capsys)
     assert not (tmp_path / "t").exists()
 
 

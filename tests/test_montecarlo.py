@@ -72,15 +72,24 @@ def test_same_seed_same_results_and_chunking_does_not_matter(plant0, pismc):
     assert c.summary["timing"]["steady_trajectories_per_s"] is None  # one chunk: no steady state
 
 
-def test_failed_and_rejected_samples_are_counted_and_left_out(plant0, pismc):
-    # payload from a wide normal: negative ones are rejected (not clipped); Ps far below
-    # nominal: |P_L| beyond the supply
-    unc = Uncertainty(payload=Normal(3.0, 4.0), Ps=Uniform(0.01, 1.0, relative=True))
-    r = monte_carlo(plant0, pismc, REF, unc, 16, chunk=16, t_final=T_SHORT, progress=False)
+@pytest.fixture(scope="module")
+def failing(plant0, pismc, tmp_path_factory):
+    """16 samples, some rejected, some beyond the supply pressure, written to a folder:
+    payload from a wide normal (negative ones are rejected, not clipped), Ps far below
+    nominal (|P_L| beyond the supply), Kt per joint."""
+    unc = Uncertainty(payload=Normal(3.0, 4.0), Ps=Uniform(0.01, 1.0, relative=True),
+                      Kt=Normal(1.0, 0.05, relative=True, per_joint=True))  # fmt: skip
+    out = tmp_path_factory.mktemp("failing") / "mc"
+    return monte_carlo(plant0, pismc, REF, unc, 16, chunk=16, t_final=T_SHORT, progress=False, out=out)
+
+
+def test_failed_and_rejected_samples_are_counted_and_left_out(failing):
+    r = failing
     m, s = r.metrics["pismc"], r.summary["controllers"]["pismc"]
     status = m["status"]
     rejected = r.values["payload"] < 0
     np.testing.assert_array_equal(status == montecarlo.REJECTED, rejected)
+    assert np.isnan(m["max_error"][rejected]).all() and np.isnan(m["t_stop"][rejected]).all()  # never simulated
     assert rejected.any() and (status == jh.Status.OVERPRESSURE).any() and (status == jh.Status.FINISHED).any()
     assert s["failures"]["rejected"] == rejected.sum()
     assert s["failures"]["overpressure"] == (status == jh.Status.OVERPRESSURE).sum()
@@ -92,8 +101,50 @@ def test_failed_and_rejected_samples_are_counted_and_left_out(plant0, pismc):
     assert np.isfinite(list(s["worst_joint_rms_error_rad"].values())).all()
 
 
+def _columns_match(table, r):
+    """`table` (column name -> sequence, one entry per sample) holds `r`'s arrays."""
+    m, n = r.metrics["pismc"], len(r.metrics["pismc"]["status"])
+    np.testing.assert_array_equal(np.asarray(table["sample"], int), np.arange(n))
+    np.testing.assert_array_equal(np.asarray(table["payload"], float), r.values["payload"])
+    assert r.values["Kt"].shape == (n, 3)
+    for j in range(3):
+        np.testing.assert_array_equal(np.asarray(table[f"Kt.j{j + 1}"], float), r.values["Kt"][:, j])
+        for metric in ("max_error", "rms_error", "peak_load_pressure"):
+            np.testing.assert_array_equal(np.asarray(table[f"pismc.{metric}.j{j + 1}"], float), m[metric][:, j])
+    assert list(table["pismc.status"]) == [jh.Status(int(c)).label for c in m["status"]]
+    np.testing.assert_array_equal(np.asarray(table["pismc.t_stop"], float), m["t_stop"])
+
+
+def test_samples_csv_and_dataframe_hold_every_sample(failing):
+    import csv
+
+    pd = pytest.importorskip("pandas")
+    r = failing
+    with open(r.out / "samples.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 16 and list(rows[0]) == list(montecarlo.sample_columns(r.values, r.metrics))
+    _columns_match({k: [row[k] for row in rows] for k in rows[0]}, r)  # full precision, "nan" for NaN
+    assert {"finished", "rejected", "pressure beyond supply"} <= {row["pismc.status"] for row in rows}
+    df = r.to_dataframe()
+    assert df.index.name == "sample" and len(df) == 16
+    _columns_match({"sample": df.index, **{k: df[k] for k in df.columns}}, r)
+    pd.testing.assert_frame_equal(pd.read_csv(r.out / "samples.csv", index_col="sample"), df)
+
+
+def test_dataframe_without_pandas_says_how_to_get_it(failing, monkeypatch):
+    monkeypatch.setitem(sys.modules, "pandas", None)  # `import pandas` then raises ImportError
+    with pytest.raises(ImportError, match=re.escape("pip install jaxhydro[pandas]")):
+        failing.to_dataframe()
+
+
 def test_bad_settings_fail_before_compiling(plant0, pismc, tmp_path):
     unc = Uncertainty.paper_default()
+    afile = tmp_path / "afile"
+    afile.write_text("")
+    with pytest.raises(ValueError, match=r"^out '.*afile/sub': .*afile is a file, not a folder$"):
+        monte_carlo(plant0, pismc, REF, unc, 10, out=afile / "sub")
+    with pytest.raises(ValueError, match=r"^out '.*afile': it is a file, not a folder$"):
+        robustness.run(plant0, pismc, REF, unc, 10, out=afile)
     with pytest.raises(ValueError, match="n_samples must be an integer >= 1"):
         monte_carlo(plant0, pismc, REF, unc, 0)
     with pytest.raises(ValueError, match="chunk=100000000 needs about .* use a chunk <="):

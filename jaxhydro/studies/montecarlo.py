@@ -13,12 +13,14 @@ With several processes (`jax.distributed`), process p takes chunks p, p + P,
 On disk (`out`): `config.json` (the settings; a resume must match them),
 `chunks/chunk_KKKKK.npz` (the chunk's sample indices, parameter values and
 every controller's per-sample metrics, written atomically as each chunk
-finishes), then `summary.json`, `envelope.npz` and the figures. A killed run
-resumes with `resume=True`: finished chunks are read back, not recomputed.
+finishes), then `summary.json` and `samples.csv` (one row per sample: its
+parameter values, and per controller its status and metrics; the same table as
+`MonteCarloResult.to_dataframe`). A killed run resumes with `resume=True`:
+finished chunks are read back, not recomputed.
 
-Per-sample status: a `Status` (0 finished), `Status.REJECTED` for a
-sample whose parameters fall outside their physical range (a negative mass
-from a wide normal) is not clipped but rejected, counted and not simulated.
+Per-sample status: a `Status` (0 finished). A sample whose parameters fall
+outside their physical range (a negative mass from a wide normal) is not clipped
+but rejected (`Status.REJECTED`), counted and not simulated: its metrics are NaN.
 Failed and rejected samples are counted by status and left out of the
 statistics; chattering samples (finished, see `Summary`) are counted apart and
 kept in them.
@@ -26,6 +28,7 @@ kept in them.
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import hashlib
 import json
@@ -39,6 +42,7 @@ from tqdm.auto import (
     tqdm,  # at import, not inside the study: its clock runs beside a compiling thread
 )
 
+from .._checks import check_output_folder
 from .._version import __version__
 from ..rollout import Status
 from . import batch as batch_lib
@@ -100,15 +104,88 @@ def balanced_chunk(n_samples: int, chunk: int, n_devices: int = 1) -> int:
 
 @dataclasses.dataclass
 class MonteCarloResult:
-    """What `monte_carlo` returns: the summary (as in summary.json), the sampled
-    parameter values (name -> (n, ...)), and per controller the per-sample metrics
-    (name -> (n, ...)), with t_envelope (S,) s the times of the saved errors."""
+    """What `monte_carlo` returns.
+
+    Attributes:
+        summary: the statistics, as in summary.json.
+        values: the sampled parameter values, name -> (n,) or (n, N) per joint.
+        metrics: per controller, its per-sample metrics, name -> (n, ...) (`batch.metrics`:
+            status codes, per-joint errors, and the saved tracking error for envelopes).
+        t_envelope: (S,) s, the times of the saved errors.
+        out: the study's folder, or None where it was kept in memory.
+    """
 
     summary: dict
     values: dict
     metrics: dict
     t_envelope: np.ndarray
     out: pathlib.Path | None
+
+    def to_dataframe(self):
+        """One row per sample, indexed by the sample's index: the sampled parameter values,
+        then per controller its status (a `Status` label), whether it chattered, the time it
+        stopped and its per-joint metrics (the columns of `sample_columns`; samples.csv
+        holds the same table).
+
+        Returns:
+            A `pandas.DataFrame` of n rows.
+
+        Raises:
+            ImportError: without pandas (`pip install jaxhydro[pandas]`).
+        """
+        try:
+            import pandas as pd
+        except ImportError:
+            raise ImportError("MonteCarloResult.to_dataframe needs pandas: pip install jaxhydro[pandas]") from None
+        return pd.DataFrame(sample_columns(self.values, self.metrics)).set_index("sample")
+
+
+def sample_columns(values: dict, metrics: dict) -> dict:
+    """The per-sample table of a study, column name -> (n,) array.
+
+    Columns: "sample" (the index); each parameter by its name, one column per joint
+    for a per-joint one ("Kt.j1", "Kt.j2", ...); then per controller C "C.status" (the
+    `Status` label), "C.chattering", "C.t_stop" (s) and its per-joint metrics
+    ("C.max_error.j1", ...: `batch.PER_JOINT_METRICS`, rad, rad, V, V, Pa, s).
+
+    Arguments:
+        values: the sampled parameter values (`MonteCarloResult.values`).
+        metrics: per controller, its per-sample metrics (`MonteCarloResult.metrics`).
+
+    Returns:
+        The columns, in order.
+    """
+
+    def spread(prefix, v):
+        v = np.asarray(v)
+        if v.ndim == 1:
+            return {prefix: v}
+        flat = v.reshape(len(v), -1)
+        return {f"{prefix}.j{j + 1}": flat[:, j] for j in range(flat.shape[1])}
+
+    n = len(next(iter(metrics.values()))["status"])
+    cols = {"sample": np.arange(n)}
+    for name, v in values.items():
+        cols.update(spread(name, v))
+    for ctrl, m in metrics.items():
+        cols[f"{ctrl}.status"] = np.array([Status.describe(c) for c in m["status"]])
+        cols[f"{ctrl}.chattering"] = np.asarray(m["chattering"], bool)
+        cols[f"{ctrl}.t_stop"] = np.asarray(m["t_stop"])
+        for metric in batch_lib.PER_JOINT_METRICS:
+            cols.update(spread(f"{ctrl}.{metric}", m[metric]))
+    return cols
+
+
+def write_samples_csv(path, columns: dict) -> None:
+    """Write `sample_columns`' table as CSV (floats to full precision, NaN as "nan"),
+    atomically."""
+    path = pathlib.Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(list(columns))
+        w.writerows(zip(*(np.asarray(v).astype(str) for v in columns.values())))
+    os.replace(tmp, path)
 
 
 def _config(plant, controllers, reference, uncertainty, n_samples, seed, chunk, t_final, dt, envelope_every):
@@ -186,6 +263,9 @@ def run_chunk(programs, uncertainty, plant, key, indices, devices=None):
         m = batch_lib.run_batch(program(), safe, devices)
         m["status"] = np.where(ok, m["status"], REJECTED)
         m["chattering"] = m["chattering"] & ok
+        for k, v in m.items():  # a rejected sample ran the nominal plant in its place: no metrics
+            if v.dtype.kind == "f":
+                m[k] = np.where(ok.reshape((-1,) + (1,) * (v.ndim - 1)), v, np.nan).astype(v.dtype)
         results[name] = m
     return values, results
 
@@ -196,15 +276,31 @@ def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n
                 devices=None) -> MonteCarloResult:  # fmt: skip
     """Run `n_samples` closed loops per controller (`controllers`: name -> designed controller).
 
-    seed: the `jax.random` seed (same seed, same samples and results). chunk:
-    samples per compiled batch at most (memory is bounded by it; the chunks are made
-    equal, `balanced_chunk`; the default 2,048 is 1,024 per device on two, per
-    sample 15 % faster than 512 each). out: folder for the per-chunk results and
-    the summary (None: keep in memory only). resume: continue the study in `out`
-    (settings must match). envelope_every: keep the
-    tracking error every this many control periods (for envelopes). Every
-    setting is checked before anything compiles.
+    Arguments:
+        plant: the nominal plant, which every sample varies.
+        controllers: name -> a controller designed on the nominal plant.
+        reference: the motion to track.
+        uncertainty: the distributions of the sampled parameters.
+        n_samples: how many plants.
+        seed: the `jax.random` seed (same seed, same samples and results).
+        chunk: samples per compiled batch at most; memory is bounded by it, and the chunks
+            are made equal (`balanced_chunk`). The default keeps two devices busy with 1,024
+            samples each.
+        out: folder for the per-chunk results, summary.json and samples.csv (None: keep in
+            memory only); checked before anything runs.
+        resume: continue the study in `out` (its settings must match).
+        t_final: the simulated time per sample (s).
+        dt: the control period (s).
+        envelope_every: keep the tracking error every this many control periods (for envelopes).
+        max_error: a sample whose error passes this (rad) has diverged.
+        progress: show a progress bar.
+        devices: the devices to shard a chunk over (default: this process's).
+
+    Returns:
+        A `MonteCarloResult`. Every setting is checked before anything compiles.
     """
+    if out is not None:
+        check_output_folder(out)
     if not isinstance(uncertainty, Uncertainty):
         raise TypeError(f"uncertainty must be a jaxhydro.Uncertainty, got {type(uncertainty).__name__}")
     if not controllers:
@@ -228,28 +324,14 @@ def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n
     n_chunks = -(-n_samples // chunk)
     mine = range(jax.process_index(), n_chunks, jax.process_count())
     done = {k for k in mine if store is not None and _chunk_path(store, k).exists()}
-    in_memory = {}
     todo = [k for k in mine if k not in done]
     # every controller's chunk program compiles in the background while the first chunk is sampled
+    # (held here until the clock stops: freeing them takes a moment)
     shapes = {n: (chunk,) + np.shape(batch_lib.parameters.nominal(plant, n)) for n in uncertainty.names}
     programs = {name: batch_lib.compile_in_background(batch_lib.metrics_program(r), shapes, devices)
                 for name, r in rollouts.items()} if todo else {}  # fmt: skip
-    marks, sizes = [time.perf_counter()], []  # programs traced and lowered; then each chunk's end and size
-    bar = _progress(sum(min(chunk, n_samples - k * chunk) for k in todo), progress)
-    for k in todo:
-        lo, hi = k * chunk, min((k + 1) * chunk, n_samples)
-        idx = np.arange(lo, lo + chunk)  # a full chunk (one compiled shape); the tail is dropped
-        values, results = run_chunk(programs, uncertainty, plant, key, idx, devices)
-        values = {n: v[: hi - lo] for n, v in values.items()}
-        results = {c: {n: v[: hi - lo] for n, v in r.items()} for c, r in results.items()}
-        if store is not None:
-            _save_chunk(_chunk_path(store, k), idx[: hi - lo], values, results)
-        else:
-            in_memory[k] = (idx[: hi - lo], values, results)
-        bar.update(hi - lo)
-        marks.append(time.perf_counter())
-        sizes.append((hi - lo) * len(controllers))
-    bar.close()
+    in_memory, marks, sizes = _run_chunks(programs, uncertainty, plant, key, todo, chunk, n_samples, store, devices,
+                                          progress)  # fmt: skip
     n_run = sum(min(chunk, n_samples - k * chunk) for k in todo)
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
@@ -270,10 +352,41 @@ def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n
     )  # fmt: skip
     t_env = np.arange(cfg.n_steps // envelope_every + 1) * envelope_every * cfg.dt
     if store is not None and jax.process_index() == 0:
-        tmp = store / "summary.tmp"
-        tmp.write_text(json.dumps(summary, indent=1))
-        os.replace(tmp, store / "summary.json")
+        _write_results(store, summary, values, per_ctrl)
     return MonteCarloResult(summary=summary, values=values, metrics=per_ctrl, t_envelope=t_env, out=store)
+
+
+def _write_results(store, summary, values, per_ctrl) -> None:
+    """summary.json and samples.csv, each written whole or not at all."""
+    tmp = store / "summary.tmp"
+    tmp.write_text(json.dumps(summary, indent=1))
+    os.replace(tmp, store / "summary.json")
+    write_samples_csv(store / "samples.csv", sample_columns(values, per_ctrl))
+
+
+def _run_chunks(programs, uncertainty, plant, key, todo, chunk, n_samples, store, devices, progress):
+    """Run chunks `todo` with `programs` (`run_chunk`), each saved to `store` as it finishes
+    (or kept in memory where store is None: returned, chunk -> (indices, values, results)),
+    and the clock marks of `_timing`: now (the programs lowered), then each chunk's end,
+    and each chunk's trajectories."""
+    in_memory = {}
+    marks, sizes = [time.perf_counter()], []
+    bar = _progress(sum(min(chunk, n_samples - k * chunk) for k in todo), progress)
+    for k in todo:
+        lo, hi = k * chunk, min((k + 1) * chunk, n_samples)
+        idx = np.arange(lo, lo + chunk)  # a full chunk (one compiled shape); the tail is dropped
+        values, results = run_chunk(programs, uncertainty, plant, key, idx, devices)
+        values = {n: v[: hi - lo] for n, v in values.items()}
+        results = {c: {n: v[: hi - lo] for n, v in r.items()} for c, r in results.items()}
+        if store is not None:
+            _save_chunk(_chunk_path(store, k), idx[: hi - lo], values, results)
+        else:
+            in_memory[k] = (idx[: hi - lo], values, results)
+        bar.update(hi - lo)
+        marks.append(time.perf_counter())
+        sizes.append((hi - lo) * len(programs))
+    bar.close()
+    return in_memory, marks, sizes
 
 
 def _timing(start, marks, sizes) -> dict:

@@ -1,10 +1,10 @@
 """The whole robustness study behind `jaxhydro montecarlo`: Monte Carlo, then the
 worst case by gradient and the sensitivity ranking, then the figures.
 
-Writes into `out` (besides the Monte Carlo's chunks): summary.json (with
-"worst_case" and "sensitivity" per controller studied by gradient),
-envelope.npz, fig_envelope.png, fig_hist_max_error.png,
-fig_error_vs_payload.png, fig_sensitivity_<controller>.png.
+Writes into `out` (besides the Monte Carlo's chunks and samples.csv): summary.json
+(with "worst_case" and "sensitivity" per controller studied by gradient), envelope.npz,
+fig_envelope.png, fig_hist_max_error.png, fig_error_vs_payload.png and
+fig_sensitivity_<controller>.png.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import jax
 import numpy as np
 
 from .. import plotting
+from .._checks import check_output_folder
 from ..rollout import Status
 from . import montecarlo, worstcase
 
@@ -100,8 +101,30 @@ def run(plant, controllers: dict, reference, uncertainty, n_samples, *, out, gra
         starts=4, steps=20, vertices=64, learning_rate=0.05, sensitivity_batch=32, log=print, progress=True,
         **mc_kw) -> dict:  # fmt: skip
     """Monte Carlo into `out`, gradient studies for the controllers in `gradient_for`, figures.
-    Returns the summary (also written to out/summary.json). The gradient studies'
-    settings are checked before the Monte Carlo starts."""
+
+    Arguments:
+        plant: the nominal plant (as for `monte_carlo`).
+        controllers: name -> a controller designed on it.
+        reference: the motion to track.
+        uncertainty: the distributions of the sampled parameters.
+        n_samples: how many plants.
+        out: the study's folder (checked before anything runs).
+        gradient_for: the controllers whose worst case and sensitivity are found by gradient
+            (names that `controllers` lacks are skipped).
+        starts: gradient ascent starts (0: no worst case); see `gradient_studies`.
+        steps: ascent steps per start.
+        vertices: vertices of the uncertainty box scored as candidate starts.
+        learning_rate: the ascent's step, as a fraction of each parameter's box.
+        sensitivity_batch: finished samples the sensitivity averages over (0: none).
+        log: where progress lines go.
+        progress: show progress bars.
+        **mc_kw: `monte_carlo`'s other keyword arguments (seed, chunk, resume, t_final, ...).
+
+    Returns:
+        The summary (also written to out/summary.json). Every setting is checked before
+        the Monte Carlo starts.
+    """
+    check_output_folder(out)
     for name, v, least in (("starts", starts, 0), ("steps", steps, 1), ("vertices", vertices, 0),
                            ("sensitivity_batch", sensitivity_batch, 0)):  # fmt: skip
         if not isinstance(v, (int, np.integer)) or v < least:
