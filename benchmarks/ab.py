@@ -1,9 +1,9 @@
 """python -m benchmarks.ab OTHER_FAST_PY [options]: the current `jaxhydro/rollout/fast.py`
 against another version of it, both compiled in one process and timed in alternation.
 
-On a VM whose speed drifts by tens of percent within minutes, runs in separate processes
-compare badly; here both versions' programs run in turn in the same process, so they share
-the machine's phase. OTHER_FAST_PY is a file, e.g. the last commit's:
+On a shared machine whose speed drifts by tens of percent within minutes, runs in separate
+processes compare badly; here both versions' programs run in turn in the same process, so a
+drift shifts both alike. OTHER_FAST_PY is a file, e.g. the last commit's:
 
     git show HEAD:jaxhydro/rollout/fast.py > /tmp/fast_head.py
     python -m benchmarks.ab /tmp/fast_head.py --case gains --batch 64 --horizon 1
@@ -74,6 +74,7 @@ def main(argv=None):
             return {"forward": cost, "gradient": jax.grad(cost)}
     else:
         import jaxhydro as jh
+        from jaxhydro._compat import unwrap_jit
         from jaxhydro.reproduce import PAPER_MOTION
         from jaxhydro.studies import Uncertainty, tuning
 
@@ -81,8 +82,9 @@ def main(argv=None):
         g0 = tuning.initial_gains("pismc", plant, ref)
         arguments = (g0, tuning.evaluation_draws(unc, plant, 0, args.batch))
         objective = tuning.make_objective(plant, g0, ref, unc, t_final=args.horizon, checkpoint=args.checkpoint)
-        make = lambda: {"forward": lambda g, d: tuning.forward.__wrapped__(objective, g, d),
-                        "gradient": lambda g, d: tuning.value_and_grad.__wrapped__(objective, g, d)}  # fmt: skip
+        forward, value_and_grad = unwrap_jit(tuning.forward), unwrap_jit(tuning.value_and_grad)
+        make = lambda: {"forward": lambda g, d: forward(objective, g, d),
+                        "gradient": lambda g, d: value_and_grad(objective, g, d)}  # fmt: skip
     programs = {}
     for version, fn in (("current", rollout.fast.simulate_fast), ("other", other.simulate_fast)):
         rollout.simulate_fast = fn  # what run_prepared calls

@@ -18,8 +18,8 @@ RESULTS = pathlib.Path(__file__).parent / "results"
 
 def matmul_gflops(n: int = 2048, repeats: int = 5) -> float:
     """The n x n matrix product's rate on the default device (float64 under JAX's x64 mode,
-    as the benchmarks run), GFLOP/s of the median run: the VM's arithmetic, to compare
-    results across VMs."""
+    as the benchmarks run), GFLOP/s of the median run: the machine's arithmetic, to compare
+    results across machines."""
     a = jnp.asarray(np.random.default_rng(0).normal(size=(n, n)))
     timing, _, _ = time_jax(lambda x: x @ x, a, repeats=repeats)
     return 2 * n**3 / timing["median_s"] / 1e9
@@ -42,9 +42,9 @@ def _cpuinfo() -> dict:
 
 
 def machine() -> dict:
-    """The machine and software of a result, with the VM's float64 matrix-product rate at
-    the time (`matmul_gflops`, 1,024^2: under a second): the development VMs' speeds differ
-    by 3x and drift within minutes."""
+    """The machine and software of a result, with the machine's float64 matrix-product rate
+    at the time (`matmul_gflops`, 1,024^2: under a second), since machines differ and a
+    shared one's speed drifts within minutes."""
     import jaxlib
 
     info = _cpuinfo()
@@ -100,7 +100,7 @@ def time_jax(fn, *args, repeats: int = 3, budget_s: float = 60.0) -> dict:
 def time_interleaved(compiled: dict, *args, repeats: int = 3, budget_s: float = 60.0) -> dict:
     """Time already compiled functions (name -> compiled) on `args` in alternation, one
     warm-up each, then `repeats` rounds (fewer if a round takes over budget_s / repeats):
-    the VM's speed drifts by tens of percent within minutes, and a drift then shifts
+    a shared machine's speed drifts by tens of percent within minutes, and a drift then shifts
     every function alike instead of one of a pair. Returns name -> `stats`."""
     for fn in compiled.values():
         jax.block_until_ready(fn(*args))

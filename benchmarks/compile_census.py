@@ -7,7 +7,7 @@ Every test process (each xdist worker) records the durations JAX reports through
 persistent cache's loads) against the test that was running; at the end the pytest
 process merges them into `benchmarks/results/compile_census.json` (per test and per
 file, seconds) and prints the files by XLA compile time. The notebooks run in kernels
-of their own, which it does not see. JAX is imported only once the session starts,
+of their own, which it does not see. JAX is imported only at `pytest_sessionstart`,
 after the root conftest.py has set the cache and XLA flags.
 """
 

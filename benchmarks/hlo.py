@@ -87,8 +87,8 @@ def per_period(hlo_text: str, n_steps: int) -> dict:
     with its nested loops, by opcode; `loops` gives each such loop's total, `arithmetic`
     the elementwise operations (`ARITHMETIC`) those kernels execute per period, by opcode
     (each an operation on a (B,) array; XLA's fusion may have copied a shared chain into
-    several kernels, and this counts every copy): the measure that has followed the
-    programs' times on a CPU best (twentieth session)."""
+    several kernels, and this counts every copy): on a CPU the measure that follows the
+    programs' times best."""
     comps = computations(hlo_text)
     total, loops, arithmetic, memo = collections.Counter(), {}, collections.Counter(), {}
     for lines in comps.values():

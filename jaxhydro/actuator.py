@@ -47,15 +47,31 @@ DEFAULT_ACTUATOR = dict(  # docs/model.md section 2, the same on every joint
 
 
 class Actuators(eqx.Module):
-    """Valve + rotary motor + gear for each of N joints (every field (N,)).
+    """Valve + rotary motor + gear for each of N joints (docs/model.md 2).
 
-    beta_e: Pa, effective bulk modulus.       Vt: m^3, total compressed volume.
-    Dm: m^3/rad, motor displacement.          Jm: kg m^2, motor inertia.
-    Bm: N m s/rad, motor viscous damping.     Kt: m^3/(s Pa), total leakage.
-    G: N m/rad, torsional spring.             Gn: rad^-2, cubic stiffening.
-    n_g: inverse gear ratio, in (0, 1].       Cd: discharge coefficient.
-    w: m, valve area gradient.                rho: kg/m^3, oil density.
-    Ps: Pa, supply pressure (return 0).       Kv: m/V, spool displacement per volt.
+    Every field is an (N,) array, one entry per joint, so the actuators may differ
+    between joints. `Actuators.uniform` builds them from scalars and the defaults; the
+    attributes are the constructor's keyword arguments.
+
+    Attributes:
+        beta_e: effective bulk modulus, Pa (> 0).
+        Vt: total compressed volume, m^3 (> 0).
+        Dm: motor displacement, m^3/rad (> 0).
+        Jm: motor inertia, kg m^2 (> 0).
+        Bm: motor viscous damping, N m s/rad (>= 0).
+        Kt: total leakage coefficient, m^3/(s Pa) (>= 0).
+        G: torsional spring, N m/rad (>= 0).
+        Gn: the spring's cubic stiffening, rad^-2 (>= 0).
+        n_g: inverse gear ratio, q = n_g thm, in (0, 1].
+        Cd: valve discharge coefficient (> 0).
+        w: valve area gradient, m (> 0).
+        rho: oil density, kg/m^3 (> 0).
+        Ps: supply pressure, Pa (> 0; return at 0).
+        Kv: spool displacement per volt, m/V (> 0).
+
+    Raises:
+        ValueError: a shape other than the others', or a value outside its range
+            (checked on concrete values).
     """
 
     beta_e: Float[Array, " n"] = eqx.field(converter=as_float)
@@ -82,9 +98,19 @@ class Actuators(eqx.Module):
 
     @classmethod
     def uniform(cls, n_joints: int, **symbols) -> Actuators:
-        """N actuators; each symbol a scalar (all joints) or an (N,) array.
+        """N actuators from a few symbols, the others at docs/model.md's defaults.
 
-        Symbols left out take docs/model.md's defaults.
+        Arguments:
+            n_joints: N.
+            **symbols: any field by name (`beta_e=0.8e9`, `Ps=21e6`, ...), each a scalar
+                (every joint) or an (N,) array (one value per joint).
+
+        Returns:
+            The `Actuators`.
+
+        Raises:
+            TypeError: an unknown symbol.
+            ValueError: an array of the wrong shape, or a value outside its range.
         """
         unknown = set(symbols) - set(ACTUATOR_SYMBOLS)
         if unknown:
@@ -104,7 +130,7 @@ class Actuators(eqx.Module):
     # --- coefficients of the third-order form (4)-(10), docs/model.md 2 -------------
     @property
     def hydraulic_stiffness(self):
-        """4 beta_e / Vt, Pa/m^3."""
+        """4 beta_e / Vt per joint, Pa/m^3."""
         return 4 * self.beta_e / self.Vt
 
     @property
@@ -127,15 +153,30 @@ class Actuators(eqx.Module):
         return -self.n_g / self.Jm
 
     def nu(self, thm, thm_d) -> Float[Array, " n"]:
-        """Spring nonlinearity nu of (4), rad/s^3."""
+        """The spring nonlinearity nu of (4).
+
+        Arguments:
+            thm: (N,) motor angles, rad.
+            thm_d: (N,) motor speeds, rad/s.
+
+        Returns:
+            (N,) rad/s^3.
+        """
         k = self.hydraulic_stiffness
         return -(self.G * self.Gn / self.Jm) * (k * self.Kt * thm**3 + 3 * thm**2 * thm_d)
 
     def flow_gain(self, p_load, u) -> Float[Array, " n"]:
-        """Kq(P_L, Xv) = Cd w sqrt(max(Ps - P_L sgn(Xv), 0) / rho), m^2/s.
+        """The valve's flow gain Kq(P_L, Xv) = Cd w sqrt(max(Ps - P_L sgn(Xv), 0) / rho).
 
         Guarded: where the pressure drop is <= 0 the flow is zero and the
         gradient finite (the double-`where` trick; no NaN from sqrt at 0).
+
+        Arguments:
+            p_load: (N,) load pressures P_L, Pa.
+            u: (N,) valve inputs, V (only their signs matter).
+
+        Returns:
+            (N,) m^2/s.
         """
         drop = self.Ps - p_load * jnp.sign(u)
         open_ = drop > 0
@@ -148,7 +189,15 @@ class Actuators(eqx.Module):
         return self.Cd * self.w * jnp.sqrt(self.Ps / self.rho)
 
     def input_gain(self, p_load, u) -> Float[Array, " n"]:
-        """b = 4 beta_e Dm Kq Kv / (Vt Jm) of (8), rad/(s^3 V)."""
+        """The input gain b = 4 beta_e Dm Kq Kv / (Vt Jm) of (8).
+
+        Arguments:
+            p_load: (N,) load pressures P_L, Pa.
+            u: (N,) valve inputs, V (only their signs matter).
+
+        Returns:
+            (N,) rad/(s^3 V).
+        """
         return self.hydraulic_stiffness * self.Dm * self.flow_gain(p_load, u) * self.Kv / self.Jm
 
     @property
@@ -157,15 +206,44 @@ class Actuators(eqx.Module):
         return self.hydraulic_stiffness * self.Dm * self.flow_gain_nominal * self.Kv / self.Jm
 
     def shaft_torque(self, thm, thm_d, thm_dd, torque) -> Float[Array, " n"]:
-        """Dm P_L = Jm thm'' + Bm thm' + G thm + G Gn thm^3 + n_g T, N m (motor equation)."""
+        """The motor equation's torque Dm P_L = Jm thm'' + Bm thm' + G thm + G Gn thm^3 + n_g T.
+
+        Arguments:
+            thm: (N,) motor angles, rad.
+            thm_d: (N,) motor speeds, rad/s.
+            thm_dd: (N,) motor accelerations, rad/s^2.
+            torque: (N,) link torques T, N m.
+
+        Returns:
+            (N,) N m at the motor shaft.
+        """
         spring = self.G * thm + self.G * self.Gn * thm**3
         return self.Jm * thm_dd + self.Bm * thm_d + spring + self.n_g * torque
 
     def load_pressure(self, thm, thm_d, thm_dd, torque) -> Float[Array, " n"]:
-        """P_L recovered from the motor state and the link torque T, Pa."""
+        """The load pressure P_L recovered from the motor state and the link torque T.
+
+        Arguments:
+            thm: (N,) motor angles, rad.
+            thm_d: (N,) motor speeds, rad/s.
+            thm_dd: (N,) motor accelerations, rad/s^2.
+            torque: (N,) link torques T, N m.
+
+        Returns:
+            (N,) Pa.
+        """
         return self.shaft_torque(thm, thm_d, thm_dd, torque) / self.Dm
 
     def pressure_rate(self, p_load, thm_d, u) -> Float[Array, " n"]:
-        """P_L' = (4 beta_e / Vt)(Kq Kv U - Kt P_L - Dm thm'), Pa/s."""
+        """The load pressure's rate P_L' = (4 beta_e / Vt)(Kq Kv U - Kt P_L - Dm thm').
+
+        Arguments:
+            p_load: (N,) load pressures P_L, Pa.
+            thm_d: (N,) motor speeds, rad/s.
+            u: (N,) applied valve inputs, V.
+
+        Returns:
+            (N,) Pa/s.
+        """
         flow = self.flow_gain(p_load, u) * self.Kv * u
         return self.hydraulic_stiffness * (flow - self.Kt * p_load - self.Dm * thm_d)

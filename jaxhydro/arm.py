@@ -35,15 +35,27 @@ GRAVITY = 9.81  # m/s^2, docs/model.md section 1
 class Arm(eqx.Module):
     """A serial chain of N revolute joints with a point payload at the tool.
 
-    Attributes (N joints):
-        joint_origin:   (N, 3) m, joint i's position in link (i-1)'s frame.
+    Every field is a per-joint array (leading axis the joint). Values given as Python
+    numbers or NumPy arrays stay NumPy arrays, so they are concrete inside `jax.jit` and
+    the fast kernel folds them in; JAX arrays (or tracers) stay JAX arrays. The attributes
+    are the constructor's keyword arguments.
+
+    Attributes:
+        joint_origin: (N, 3) m, joint i's position in link (i-1)'s frame (the world for
+            i = 0).
         joint_rotation: (N, 3, 3) fixed rotation of joint i's frame in link (i-1)'s frame.
-        joint_axis:     (N, 3) unit rotation axis in joint i's frame.
-        link_mass:      (N,) kg.
-        link_com:       (N, 3) m, centre of mass in the link frame.
-        link_inertia:   (N, 3, 3) kg m^2, about the centre of mass, link frame.
-        tool:           (3,) m, tool point in the last link's frame.
-        payload:        () kg, point mass xi at the tool point (docs/model.md 1).
+        joint_axis: (N, 3) unit rotation axis in joint i's frame.
+        link_mass: (N,) kg.
+        link_com: (N, 3) m, centre of mass in the link's frame.
+        link_inertia: (N, 3, 3) kg m^2, about the centre of mass, in the link's frame
+            (symmetric positive semi-definite).
+        tool: (3,) m, the tool point in the last link's frame.
+        payload: () kg, the point mass xi at the tool point (docs/model.md 1).
+
+    Raises:
+        ValueError: a shape that does not match, a negative mass, a non-finite position,
+            an inertia that is not positive semi-definite or an axis that is not a unit
+            vector (value checks run on concrete values only).
     """
 
     joint_origin: Float[Array, "n 3"] = eqx.field(converter=as_float)
@@ -76,6 +88,7 @@ class Arm(eqx.Module):
 
     @property
     def n_joints(self) -> int:
+        """N, the number of joints."""
         return self.link_mass.shape[-1]
 
 
@@ -89,8 +102,13 @@ def _rotation(axis: Float[Array, " 3"], angle) -> Float[Array, "3 3"]:
 def forward_kinematics(arm: Arm, q: Float[Array, " n"]):
     """Link frames in the world.
 
-    Returns (origins (N, 3) m, rotations (N, 3, 3), axes (N, 3)): link i's
-    frame origin and orientation, and joint i's axis in world coordinates.
+    Arguments:
+        arm: the chain.
+        q: (N,) joint angles, rad.
+
+    Returns:
+        origins (N, 3) m, rotations (N, 3, 3) and axes (N, 3): link i's frame origin and
+        orientation, and joint i's axis, in world coordinates.
     """
     p = jnp.zeros(3, dtype=q.dtype)
     r = jnp.eye(3, dtype=q.dtype)
@@ -114,16 +132,31 @@ def _points(arm: Arm, q):
 
 
 def tool_position(arm: Arm, q: Float[Array, " n"]) -> Float[Array, " 3"]:
-    """World position of the tool point (m)."""
+    """World position of the tool point.
+
+    Arguments:
+        arm: the chain.
+        q: (N,) joint angles, rad.
+
+    Returns:
+        (3,) m.
+    """
     return _points(arm, q)[1]
 
 
 def mass_matrix_from_energy(arm: Arm, q: Float[Array, " n"]) -> Float[Array, "n n"]:
-    """M(q, xi) from the kinetic energy, kg m^2: sum of m Jv^T Jv + Jw^T R I R^T Jw.
+    """M(q, xi) from the kinetic energy: the sum of m Jv^T Jv + Jw^T R I R^T Jw.
 
     The reference construction of docs/model.md 1 (link Jacobians by autodiff); the
-    hot path uses `mass_matrix` (from the Newton-Euler recursion) and the tests
-    check that both agree.
+    rollout uses `mass_matrix` (from the Newton-Euler recursion), and the tests check
+    that both agree.
+
+    Arguments:
+        arm: the chain.
+        q: (N,) joint angles, rad.
+
+    Returns:
+        (N, N) kg m^2, symmetric.
     """
     n = arm.n_joints
     jv_com, jv_tool = jax.jacfwd(lambda q_: _points(arm, q_))(q)  # (N,3,N), (3,N)
@@ -138,21 +171,47 @@ def mass_matrix_from_energy(arm: Arm, q: Float[Array, " n"]) -> Float[Array, "n 
 
 
 def potential_energy(arm: Arm, q: Float[Array, " n"], gravity) -> Float[Array, ""]:
-    """V(q, xi) in J for the world gravity vector `gravity` (m/s^2)."""
+    """The potential energy V(q, xi) of the links and the payload.
+
+    Arguments:
+        arm: the chain.
+        q: (N,) joint angles, rad.
+        gravity: (3,) world gravity vector, m/s^2.
+
+    Returns:
+        () J.
+    """
     coms, tool = _points(arm, q)
     return -(arm.link_mass @ (coms @ gravity) + arm.payload * (tool @ gravity))
 
 
 def kinetic_energy(arm: Arm, q, qd) -> Float[Array, ""]:
-    """(1/2) q'^T M(q) q' in J, from the kinetic-energy mass matrix."""
+    """The kinetic energy (1/2) q'^T M(q) q', from the kinetic-energy mass matrix.
+
+    Arguments:
+        arm: the chain.
+        q: (N,) joint angles, rad.
+        qd: (N,) joint speeds, rad/s.
+
+    Returns:
+        () J.
+    """
     return 0.5 * qd @ mass_matrix_from_energy(arm, q) @ qd
 
 
 def coriolis_matrix(arm: Arm, q: Float[Array, " n"], qd: Float[Array, " n"]) -> Float[Array, "n n"]:
-    """C(q, q') with D = C q' (2), from the Christoffel symbols of M, kg m^2/s.
+    """C(q, q') with D = C q' (2), from the Christoffel symbols of M.
 
     C_ij = sum_k G_ijk q'_k, G_ijk = (dM_ij/dq_k + dM_ik/dq_j - dM_jk/dq_i) / 2,
     so that Mdot - 2 C is skew-symmetric.
+
+    Arguments:
+        arm: the chain.
+        q: (N,) joint angles, rad.
+        qd: (N,) joint speeds, rad/s.
+
+    Returns:
+        (N, N) kg m^2/s.
     """
     dm = jax.jacfwd(mass_matrix_from_energy, argnums=1)(arm, q)  # dm[i, j, k] = dM_ij / dq_k
     christoffel = 0.5 * (dm + jnp.swapaxes(dm, 1, 2) - jnp.transpose(dm, (2, 0, 1)))
@@ -166,7 +225,7 @@ def _cross(a, b):
 
 
 def inverse_dynamics(arm: Arm, q, qd, qdd, gravity) -> Float[Array, " n"]:
-    """Joint torques T = M q'' + D + g of (1), N m, by the Newton-Euler recursion.
+    """Joint torques T = M q'' + D + g of (1), by the Newton-Euler recursion.
 
     Outward: each link's angular velocity and acceleration and the linear
     acceleration of its joint origin and centre of mass (gravity enters as the
@@ -174,6 +233,16 @@ def inverse_dynamics(arm: Arm, q, qd, qdd, gravity) -> Float[Array, " n"]:
     the torque is the moment along the joint axis. The payload is a point mass
     at the tool on the last link. O(N) and free of nested autodiff, so its jvp
     (h of (15)) stays cheap.
+
+    Arguments:
+        arm: the chain.
+        q: (N,) joint angles, rad.
+        qd: (N,) joint speeds, rad/s.
+        qdd: (N,) joint accelerations, rad/s^2.
+        gravity: (3,) world gravity vector, m/s^2.
+
+    Returns:
+        (N,) N m.
     """
     n = arm.n_joints
     dt = q.dtype
@@ -215,7 +284,15 @@ def inverse_dynamics(arm: Arm, q, qd, qdd, gravity) -> Float[Array, " n"]:
 
 
 def mass_matrix(arm: Arm, q: Float[Array, " n"]) -> Float[Array, "n n"]:
-    """M(q, xi) of (1), kg m^2: dT/dq'' of the recursion at q' = 0 without gravity."""
+    """M(q, xi) of (1): dT/dq'' of the Newton-Euler recursion at q' = 0 without gravity.
+
+    Arguments:
+        arm: the chain.
+        q: (N,) joint angles, rad.
+
+    Returns:
+        (N, N) kg m^2, symmetric.
+    """
     zero = jnp.zeros_like(q)
     no_g = jnp.zeros(3, dtype=q.dtype)
     m = jax.jacfwd(lambda qdd: inverse_dynamics(arm, q, zero, qdd, no_g))(zero)
@@ -223,20 +300,50 @@ def mass_matrix(arm: Arm, q: Float[Array, " n"]) -> Float[Array, "n n"]:
 
 
 def gravity_torque(arm: Arm, q: Float[Array, " n"], gravity) -> Float[Array, " n"]:
-    """g(q, xi) of (1), N m (the tests check it is dV/dq)."""
+    """g(q, xi) of (1): the torques that hold the arm at rest (the tests check it is dV/dq).
+
+    Arguments:
+        arm: the chain.
+        q: (N,) joint angles, rad.
+        gravity: (3,) world gravity vector, m/s^2.
+
+    Returns:
+        (N,) N m.
+    """
     zero = jnp.zeros_like(q)
     return inverse_dynamics(arm, q, zero, zero, gravity)
 
 
 def coriolis(arm: Arm, q: Float[Array, " n"], qd: Float[Array, " n"]) -> Float[Array, " n"]:
-    """D(q, q') = C(q, q') q' of (1)-(2), N m."""
+    """D(q, q') = C(q, q') q' of (1)-(2): the Coriolis and centrifugal torques.
+
+    Arguments:
+        arm: the chain.
+        q: (N,) joint angles, rad.
+        qd: (N,) joint speeds, rad/s.
+
+    Returns:
+        (N,) N m.
+    """
     zero = jnp.zeros_like(q)
     return inverse_dynamics(arm, q, qd, zero, jnp.zeros(3, dtype=q.dtype))
 
 
 def torque_and_rate_terms(arm: Arm, q, qd, qdd, gravity):
-    """(T, h, M) at (q, q', q''): the torque (1), the rest h of its rate in
-    Tdot = M q''' + h (15), h = jvp(T, (q, q', q''), (q', q'', 0)), and M."""
+    """The torque (1), the rest h of its rate in Tdot = M q''' + h (15), and M.
+
+    h = jvp(T, (q, q', q''), (q', q'', 0)): one forward-mode derivative of the recursion.
+
+    Arguments:
+        arm: the chain.
+        q: (N,) joint angles, rad.
+        qd: (N,) joint speeds, rad/s.
+        qdd: (N,) joint accelerations, rad/s^2.
+        gravity: (3,) world gravity vector, m/s^2.
+
+    Returns:
+        T (N,) N m, h (N,) N m/s and M (N, N) kg m^2.
+    """
     t, h = jax.jvp(
         lambda q_, qd_, qdd_: inverse_dynamics(arm, q_, qd_, qdd_, gravity),
         (q, qd, qdd),
@@ -246,7 +353,19 @@ def torque_and_rate_terms(arm: Arm, q, qd, qdd, gravity):
 
 
 def torque_rate(arm: Arm, q, qd, qdd, qddd, gravity) -> Float[Array, " n"]:
-    """Tdot = M q''' + h of (15), N m/s."""
+    """Tdot = M q''' + h of (15): the rate of the joint torques along the motion.
+
+    Arguments:
+        arm: the chain.
+        q: (N,) joint angles, rad.
+        qd: (N,) joint speeds, rad/s.
+        qdd: (N,) joint accelerations, rad/s^2.
+        qddd: (N,) joint jerks, rad/s^3.
+        gravity: (3,) world gravity vector, m/s^2.
+
+    Returns:
+        (N,) N m/s.
+    """
     _, h, m = torque_and_rate_terms(arm, q, qd, qdd, gravity)
     return m @ qddd + h
 
@@ -254,12 +373,29 @@ def torque_rate(arm: Arm, q, qd, qdd, qddd, gravity) -> Float[Array, " n"]:
 def anthropomorphic_arm(
     d1=0.5, Izz1=0.6, m2=12.0, l2=0.6, lc2=0.3, m3=8.0, l3=0.5, lc3=0.25, payload=0.0
 ) -> Arm:
-    """The default 3-DOF revolute arm of docs/model.md section 1 (lengths m, masses kg).
+    """The default 3-DOF revolute arm of docs/model.md section 1.
 
     Joint 1 is the vertical waist axis, joints 2 and 3 are horizontal; q2 is
     the elevation of link 2, q3 link 3's angle relative to link 2, both
     positive up. Links 2 and 3 are slender rods (I = m l^2 / 12 about a
     perpendicular axis, 0 about their own).
+
+    Arguments:
+        d1: shoulder height, m.
+        Izz1: waist column inertia about joint 1, kg m^2.
+        m2: link 2's mass, kg.
+        l2: link 2's length, m.
+        lc2: link 2's centre of mass from joint 2, m.
+        m3: link 3's mass, kg.
+        l3: link 3's length, m.
+        lc3: link 3's centre of mass from joint 3, m.
+        payload: point mass at the tip of link 3, kg.
+
+    Returns:
+        An `Arm` of 3 joints (NumPy leaves where every dimension is a host value).
+
+    Raises:
+        ValueError: a negative length, mass or inertia.
     """
     for name, v in dict(d1=d1, l2=l2, lc2=lc2, l3=l3, lc3=lc3).items():
         _checks.check_nonnegative(name, v, "m")

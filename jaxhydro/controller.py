@@ -36,15 +36,26 @@ from .nominal import block_rows
 
 
 class ControlInfo(eqx.Module):
-    """Per-sample diagnostics: sigma (N,) (0 for controllers without a surface)
-    and the switching gain rho = gamma1 ||Z|| + gamma2 ||Xd|| + gamma3 ||Omega||."""
+    """Per-sample diagnostics of a control law.
+
+    Attributes:
+        sigma: (N,) the sliding variable (0 for controllers without a surface).
+        rho: () the switching gain rho = gamma1 ||Z|| + gamma2 ||Xd|| + gamma3 ||Omega||
+            (0 for controllers without one).
+    """
 
     sigma: Float[Array, " n"]
     rho: Float[Array, ""]
 
 
 class ControllerState(eqx.Module):
-    """xi: integral state; rate: xi' at the last sample; t: that sample's time (s)."""
+    """A controller's state between samples.
+
+    Attributes:
+        xi: (k,) the integral state (empty for a controller without one).
+        rate: (k,) xi' at the last sample.
+        t: () that sample's time, s.
+    """
 
     xi: Float[Array, " k"]
     rate: Float[Array, " k"]
@@ -52,35 +63,106 @@ class ControllerState(eqx.Module):
 
 
 class AbstractController(eqx.Module):
-    """Base class. `n_g` (N,) expresses the joint-space reference in motor coordinates."""
+    """The base class of every controller.
+
+    A subclass has a field `n_g` (N,), the inverse gear ratios that express the
+    joint-space reference in motor coordinates, and implements `law` (and `integrand`
+    where it has an integral state); `init`, `step` and the continuous-time form follow.
+    """
 
     n_g: eqx.AbstractVar[Float[Array, " n"]]
 
     @abc.abstractmethod
-    def law(self, x, xd, jd, xi) -> tuple[Float[Array, " n"], ControlInfo]: ...
+    def law(self, x, xd, jd, xi) -> tuple[Float[Array, " n"], ControlInfo]:
+        """The control law.
+
+        Arguments:
+            x: (3N,) plant state (motor coordinates).
+            xd: (3N,) desired state.
+            jd: (N,) desired motor jerk, rad/s^3.
+            xi: (k,) integral state.
+
+        Returns:
+            The valve inputs (N,) V, and a `ControlInfo`.
+        """
 
     def integrand(self, x, xd) -> Float[Array, " k"]:
+        """The integral state's rate (none by default).
+
+        Arguments:
+            x: (3N,) plant state.
+            xd: (3N,) desired state.
+
+        Returns:
+            (k,) xi'.
+        """
         return jnp.zeros(0, dtype=x.dtype)
 
     def at(self, t) -> AbstractController:
-        """The controller in force at time t (s): itself, unless its gains vary with time."""
+        """The controller in force at a time: itself, unless its gains vary with time.
+
+        Arguments:
+            t: time, s.
+
+        Returns:
+            A controller of fixed gains.
+        """
         return self
 
     def desired(self, t, reference):
-        """(Xd (3N,), thm_d''' (N,)) at time t."""
+        """The reference in motor coordinates.
+
+        Arguments:
+            t: time, s.
+            reference: the reference motion.
+
+        Returns:
+            Xd (3N,) and thm_d''' (N,) at t.
+        """
         return reference.motor_state(t, self.n_g)
 
     def init(self, t0, x0, reference) -> ControllerState:
+        """The controller's state at the first sample.
+
+        Arguments:
+            t0: the start time, s.
+            x0: (3N,) the plant's initial state.
+            reference: the reference motion.
+
+        Returns:
+            A `ControllerState` with a zero integral state.
+        """
         xd, _ = self.desired(t0, reference)
         rate = self.at(t0).integrand(x0, xd)
         return ControllerState(xi=jnp.zeros_like(rate), rate=rate, t=jnp.asarray(t0, x0.dtype))
 
     def step(self, state: ControllerState, t, x, reference):
-        """One control period: integral by the trapezoid rule, then the law."""
+        """One control period: the integral state by the trapezoid rule, then the law.
+
+        Arguments:
+            state: the `ControllerState` of the previous sample.
+            t: this sample's time, s.
+            x: (3N,) the plant state.
+            reference: the reference motion.
+
+        Returns:
+            The valve inputs (N,) V, a `ControlInfo` and the new `ControllerState`.
+        """
         return self.step_desired(state, t, x, *self.desired(t, reference))
 
     def step_desired(self, state: ControllerState, t, x, xd, jd):
-        """`step` with the desired state xd and jerk jd given (e.g. tabulated in advance)."""
+        """`step` with the reference already evaluated (e.g. tabulated in advance).
+
+        Arguments:
+            state: the `ControllerState` of the previous sample.
+            t: this sample's time, s.
+            x: (3N,) the plant state.
+            xd: (3N,) the desired state at t.
+            jd: (N,) the desired motor jerk at t, rad/s^3.
+
+        Returns:
+            The valve inputs (N,) V, a `ControlInfo` and the new `ControllerState`.
+        """
         now = self.at(t)
         rate = now.integrand(x, xd)
         xi = state.xi + 0.5 * (t - state.t) * (state.rate + rate)
@@ -90,7 +172,19 @@ class AbstractController(eqx.Module):
 
 # --- linear design on the input rows (docs/model.md 5-6) ----------------------------
 def validate_poles(poles, n_joints: int) -> np.ndarray | Float[Array, "n 3"]:
-    """Poles (N, 3) per joint: real part < 0, complex ones with their conjugate."""
+    """Check and broadcast poles: three per joint, real part < 0, complex ones with their conjugate.
+
+    Arguments:
+        poles: (N, 3) per joint, or (3,) for every joint, rad/s.
+        n_joints: N.
+
+    Returns:
+        (N, 3) poles.
+
+    Raises:
+        ValueError: a wrong shape, a pole with Re >= 0, or a complex pole without its
+            conjugate (value checks on concrete poles only).
+    """
     poles_arr = jnp.asarray(poles)
     if poles_arr.shape not in ((3,), (n_joints, 3)):
         raise ValueError(
@@ -114,6 +208,12 @@ def characteristic_rows(poles: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
 
     That is the input row of the companion matrix with eigenvalues `poles`.
     Differentiable in real poles.
+
+    Arguments:
+        poles: (N, 3) rad/s.
+
+    Returns:
+        (N, 3) rows (real).
     """
     p1, p2, p3 = poles[:, 0], poles[:, 1], poles[:, 2]
     c2 = -(p1 + p2 + p3)
@@ -124,16 +224,37 @@ def characteristic_rows(poles: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
 
 
 def place_poles(a_r, b_r, poles) -> Float[Array, "n 3n"]:
-    """K = B_r^-1 (A_des_r - A_r): A + B K has exactly the poles (docs/model.md 5)."""
+    """The state feedback K = B_r^-1 (A_des_r - A_r): A + B K has exactly the poles (docs/model.md 5).
+
+    Differentiable in the poles.
+
+    Arguments:
+        a_r: (N, 3N) input rows of A.
+        b_r: (N, N) input rows of B.
+        poles: (N, 3) rad/s.
+
+    Returns:
+        (N, 3N) K.
+    """
     a_des = block_rows(characteristic_rows(poles).astype(a_r.dtype))
     return jnp.linalg.solve(b_r, a_des - a_r)
 
 
 @jax.custom_jvp
 def matvec(m: Float[Array, "k n"], v: Float[Array, " n"]) -> Float[Array, " k"]:
-    """m @ v written out as k sums of n products: for the controllers' small matrices
-    (N x 3N), elementwise work that XLA fuses with its neighbours (under vmap, (B,)
-    arrays) rather than a matrix-product call per product and control period."""
+    """m @ v written out as k sums of n products.
+
+    For the controllers' small matrices (N x 3N): elementwise work that XLA fuses with
+    its neighbours (under vmap, (B,) arrays) rather than a matrix-product call per
+    product and control period.
+
+    Arguments:
+        m: (k, n) matrix.
+        v: (n,) vector.
+
+    Returns:
+        (k,) m @ v.
+    """
     k, n = m.shape
     rows, vs = [[m[i, j] for j in range(n)] for i in range(k)], [v[j] for j in range(n)]
     return jnp.stack([functools.reduce(operator.add, (a * b for a, b in zip(row, vs))) for row in rows])
@@ -146,11 +267,8 @@ def _matvec_jvp(primals, tangents):
     of its own, so the k n scalars m[i, j] of the elementwise form would each be one;
     here k rows are, and the tangent keeps m and v whole (under vmap, with the tangents
     batched, `rollout.fast._batched_tangents`, each sample's cotangent of a shared m is one
-    (k, n) accumulation per step, summed over the batch after the loop). The
-    gradient benchmark's program (1 s, batch 64): 1,005 -> 797 fusions, gradient /
-    forward 7.3-8.1x -> 6.3-7.0x; the tuning cost's gradient (test-suite flags) traces in
-    5.6-6.0 s (6.1-6.3) and compiles in 6.9-7.2 s (7.8-7.9; paired runs). The forward
-    pass keeps the elementwise form: a broadcast one is 31 % slower at batch 1,024."""
+    (k, n) accumulation per step, summed over the batch after the loop). The forward pass
+    keeps the elementwise form, which runs faster there."""
     (m, v), (dm, dv) = primals, tangents
     # one row at a time, stacked like the elementwise form (vmap places the batch alike)
     primal = jnp.stack([jnp.sum(m[i] * v, axis=-1) for i in range(m.shape[0])])
@@ -158,5 +276,15 @@ def _matvec_jvp(primals, tangents):
 
 
 def feedforward(b_inv, a_r, xd, jd) -> Float[Array, " n"]:
-    """Omega = B_r^-1 (thm_d''' - A_r Xd), the exact solution of (29)."""
+    """The feedforward Omega = B_r^-1 (thm_d''' - A_r Xd), the exact solution of (29).
+
+    Arguments:
+        b_inv: (N, N) B_r^-1.
+        a_r: (N, 3N) input rows of A.
+        xd: (3N,) desired state.
+        jd: (N,) desired motor jerk, rad/s^3.
+
+    Returns:
+        (N,) Omega, V.
+    """
     return matvec(b_inv, jd - matvec(a_r, xd))

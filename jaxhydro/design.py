@@ -77,7 +77,7 @@ def _fast_spec(plant):
 
 def _drift_and_input_matrix(plant, spec, x, u):
     """`Plant.drift_and_input_matrix` on the fast kernel where it applies (spec not None):
-    the same values, a sixth of the compile time."""
+    the same values, compiled in much less time."""
     if spec is None:
         return plant.drift_and_input_matrix(x, u)
     f_r, b_r = PlantKernel.build(plant, spec).drift_and_input_matrix(tuple(x), tuple(u))
@@ -226,7 +226,7 @@ def hitting_report(plant, controller: PISMC, reference, result: SimResult) -> Hi
     # sigma' does not depend on the switching function: without it, one compiled program
     # serves the boundary-layer and the unit-vector controllers alike
     controller = eqx.tree_at(lambda c: c.switching, controller, None)
-    # X' from the fast kernel where it applies (it compiles in a sixth of the time)
+    # X' from the fast kernel where it applies (it compiles much faster)
     return _hitting(plant, controller, reference, result, width, _fast_spec(plant))
 
 

@@ -27,7 +27,14 @@ DEFAULT_POLES = (-70.0, -87.5, -105.0)  # rad/s, every joint (docs/model.md 6)
 
 
 class IJC(AbstractController):
-    """a_r (N, 3N), b_r (N, N) diagonal: the decoupled nominal rows; k (N, 3N) block-diagonal."""
+    """A designed independent joint controller (docs/model.md 6). Build it with `IJC.design`.
+
+    Attributes:
+        n_g: (N,) inverse gear ratios.
+        a_r: (N, 3N) the decoupled nominal input rows.
+        b_r: (N, N) diagonal: each joint's input gain.
+        k: (N, 3N) block-diagonal state feedback.
+    """
 
     n_g: Float[Array, " n"]
     a_r: Float[Array, "n 3n"]
@@ -38,8 +45,23 @@ class IJC(AbstractController):
     def design(
         cls, plant, reference, poles=DEFAULT_POLES, q_bar=None, payload_bar=0.0, leakage_damping=False
     ) -> IJC:
-        """Design each joint's servo at q_bar (default mid-motion), payload_bar kg
-        (leakage_damping: as in `PISMC.design`)."""
+        """Design each joint's servo on its own actuator and reflected inertia.
+
+        Arguments:
+            plant: the nominal `Plant`.
+            reference: the reference motion (its midpoint is the default q_bar).
+            poles: (N, 3) or (3,) closed-loop poles per joint, rad/s, Re < 0.
+            q_bar: (N,) the nominal configuration, rad (default: the reference's midpoint).
+            payload_bar: the nominal payload, kg.
+            leakage_damping: as in `PISMC.design`.
+
+        Returns:
+            The `IJC`.
+
+        Raises:
+            ValueError: poles or q_bar out of range or of the wrong shape, or a reference
+                with another number of joints.
+        """
         n = plant.n_joints
         if reference.n_joints != n:
             raise ValueError(f"reference has {reference.n_joints} joints, the plant {n}")
@@ -51,6 +73,17 @@ class IJC(AbstractController):
         return cls(n_g=plant.n_g, a_r=a_r, b_r=b_r, k=k)
 
     def law(self, x, xd, jd, xi):
+        """The control law U_i = K_i Z_i + Omega_i (43)-(44).
+
+        Arguments:
+            x: (3N,) plant state.
+            xd: (3N,) desired state.
+            jd: (N,) desired motor jerk, rad/s^3.
+            xi: unused (no integral state).
+
+        Returns:
+            The valve inputs (N,) V and a `ControlInfo` of zeros.
+        """
         omega = feedforward(jnp.diag(1.0 / jnp.diag(self.b_r)), self.a_r, xd, jd)
         u = matvec(self.k, x - xd) + omega
         return u, ControlInfo(sigma=jnp.zeros_like(omega), rho=jnp.zeros((), dtype=x.dtype))

@@ -8,8 +8,18 @@ from .rollout import SimResult, Status
 
 
 def records(result: SimResult, controller: str, payload_kg: float) -> list[dict]:
-    """One record per joint: {controller, payload_kg, joint, rms_error_rad, max_error_rad,
-    rms_u_volt, u_total_variation, peak_load_pressure_pa, saturated_fraction, status}."""
+    """The per-joint records of a rollout (the rows of `metrics.json`).
+
+    Arguments:
+        result: a `SimResult`.
+        controller: the controller's name in the records.
+        payload_kg: the payload it ran at, kg.
+
+    Returns:
+        One dict per joint: controller, payload_kg, joint (from 1), rms_error_rad,
+        max_error_rad, rms_u_volt, u_total_variation, peak_load_pressure_pa,
+        saturated_fraction and status (its label).
+    """
     s = result.summary
     n = np.shape(s.rms_error)[-1]
     return [
@@ -30,7 +40,14 @@ def records(result: SimResult, controller: str, payload_kg: float) -> list[dict]
 
 
 def format_table(rows: list[dict]) -> str:
-    """A fixed-width text table of `records` rows."""
+    """A fixed-width text table of `records` rows.
+
+    Arguments:
+        rows: dicts from `records`.
+
+    Returns:
+        The table, one line per row under a header.
+    """
     head = f"{'controller':<16}{'kg':>5}{'joint':>6}{'rms err rad':>13}{'max err rad':>13}{'rms U V':>9}{'TV(U) V':>11}{'peak P_L MPa':>14}{'sat %':>7}  status"
     lines = [head, "-" * len(head)]
     for r in rows:

@@ -27,13 +27,28 @@ from .plant import Plant, spd_solve
 
 
 def block_rows(a: Float[Array, "n 3"]) -> Float[Array, "n 3n"]:
-    """Stack per-joint rows (a_i1, a_i2, a_i3) into the (N, 3N) block-diagonal A_r."""
+    """Stack per-joint rows (a_i1, a_i2, a_i3) into the block-diagonal input rows A_r.
+
+    Arguments:
+        a: (N, 3) one row per joint.
+
+    Returns:
+        (N, 3N) A_r.
+    """
     n = a.shape[0]
     return (jnp.eye(n, dtype=a.dtype)[:, :, None] * a[:, None, :]).reshape(n, 3 * n)
 
 
 def chain(a_r: Float[Array, "n 3n"], b_r: Float[Array, "n n"]):
-    """Full (A (3N, 3N), B (3N, N)) from the input rows; chained rows thm' , thm''."""
+    """The full chained matrices from their input rows (rows thm -> thm', thm' -> thm'' exact).
+
+    Arguments:
+        a_r: (N, 3N) input rows of A.
+        b_r: (N, N) input rows of B.
+
+    Returns:
+        A (3N, 3N) and B (3N, N).
+    """
     n = b_r.shape[0]
     shift = jnp.eye(3, k=1, dtype=a_r.dtype)  # rows thm -> thm', thm' -> thm''
     a = jnp.kron(jnp.eye(n, dtype=a_r.dtype), shift).at[2::3].set(a_r)
@@ -42,18 +57,35 @@ def chain(a_r: Float[Array, "n 3n"], b_r: Float[Array, "n n"]):
 
 
 def input_rows(a, b):
-    """The input rows (A_r, B_r) of full chained matrices (inverse of `chain`)."""
+    """The input rows of full chained matrices (the inverse of `chain`).
+
+    Arguments:
+        a: (3N, 3N) A.
+        b: (3N, N) B.
+
+    Returns:
+        A_r (N, 3N) and B_r (N, N).
+    """
     return a[2::3], b[2::3]
 
 
 def nominal_input_rows(
     plant: Plant, q_bar, payload=0.0, decoupled: bool = False, leakage_damping: bool = False
 ):
-    """(A_bar_r (N, 3N), B_bar_r (N, N)) at rest at q_bar (rad), payload (kg).
+    """The nominal model's input rows at rest at q_bar (docs/model.md 4).
 
-    leakage_damping=True keeps the part f * M(q_bar) Ng thm'' of f * T in A_bar
-    (the refinement of docs/model.md 4: the leakage damping reflected through the
-    link inertia), which the plain nominal model drops.
+    Arguments:
+        plant: a `Plant`.
+        q_bar: (N,) the configuration, rad.
+        payload: the payload, kg.
+        decoupled: the independent-joint model of docs/model.md 6 (each joint sees only
+            its own reflected inertia).
+        leakage_damping: keep the part f * M(q_bar) Ng thm'' of f * T in A_bar (the
+            refinement of docs/model.md 4: the leakage damping reflected through the link
+            inertia), which the plain nominal model drops.
+
+    Returns:
+        A_bar_r (N, 3N) and B_bar_r (N, N).
     """
     _checks.check_shape("q_bar", q_bar, (plant.n_joints,))
     _checks.check_nonnegative("payload", payload, "kg")
@@ -80,5 +112,17 @@ def _nominal_rows(plant: Plant, q_bar, payload, decoupled: bool, leakage_damping
 
 
 def nominal_model(plant: Plant, q_bar, payload=0.0, decoupled: bool = False, leakage_damping: bool = False):
-    """(A_bar (3N, 3N), B_bar (3N, N)) of docs/model.md 4 at q_bar (rad), payload (kg)."""
+    """The nominal linear model (A_bar, B_bar) of docs/model.md 4.
+
+    Arguments:
+        plant: a `Plant`.
+        q_bar: (N,) the configuration, rad.
+        payload: the payload, kg.
+        decoupled: the independent-joint model of docs/model.md 6.
+        leakage_damping: keep the leakage damping reflected through the link inertia
+            (see `nominal_input_rows`).
+
+    Returns:
+        A_bar (3N, 3N) and B_bar (3N, N).
+    """
     return chain(*nominal_input_rows(plant, q_bar, payload, decoupled, leakage_damping))

@@ -34,13 +34,23 @@ DEFAULT_DELTA = 2e4
 
 
 class PISMC(AbstractController):
-    """A designed PISMC. Build it with `PISMC.design`; every field is a leaf.
+    """A designed PISMC (docs/model.md 5). Build it with `PISMC.design`; every field is a leaf.
 
-    a_bar_r, b_bar_r: nominal input rows (N, 3N), (N, N). c: surface C (N, 3N).
-    k: state feedback K (N, 3N). gammas: (3,) of (37). switching: s(sigma).
-    Derived at design time (so that no matrix is inverted per control period):
-    b_bar_inv = B_bar_r^-1, cb_inv = (C B_bar)^-1, integral_gain = C (A_bar + B_bar K).
-    Build a new controller with `design` rather than editing fields in place.
+    The matrices B_bar_r^-1, (C B_bar)^-1 and C (A_bar + B_bar K) are derived at design
+    time, so no matrix is inverted per control period: build a new controller with
+    `design` rather than editing fields in place.
+
+    Attributes:
+        n_g: (N,) inverse gear ratios.
+        a_bar_r: (N, 3N) nominal input rows of A_bar.
+        b_bar_r: (N, N) nominal input rows of B_bar.
+        c: (N, 3N) the sliding surface C.
+        k: (N, 3N) the state feedback K.
+        gammas: (3,) the switching gains of (37).
+        switching: the switching function s(sigma).
+        b_bar_inv: (N, N) B_bar_r^-1.
+        cb_inv: (N, N) (C B_bar)^-1.
+        integral_gain: (N, 3N) C (A_bar + B_bar K).
     """
 
     n_g: Float[Array, " n"]
@@ -68,12 +78,29 @@ class PISMC(AbstractController):
         c3=None,
         leakage_damping=False,
     ) -> PISMC:
-        """Design on the nominal model at q_bar (default: mid-motion), payload_bar kg.
+        """Design a PISMC on the nominal model (docs/model.md 4-5).
 
-        poles: (N, 3) or (3,) rad/s, Re < 0. gammas: three positive gains.
-        delta: boundary-layer width (units of sigma). switching: 'boundary',
-        'unit', 'tanh' or an `AbstractSwitching`. c3: (N,) surface weights
-        (default sqrt(B_bar_11 / B_bar_ii), docs/model.md 5).
+        Differentiable in the poles, gammas, delta and c3 (as `jaxhydro tune` uses it).
+
+        Arguments:
+            plant: the nominal `Plant`.
+            reference: the reference motion (its midpoint is the default q_bar).
+            poles: (N, 3) or (3,) closed-loop poles of A_bar + B_bar K, rad/s, Re < 0.
+            gammas: the three positive switching gains of (37).
+            delta: the boundary-layer width, in units of sigma (> 0).
+            switching: 'boundary' (default), 'unit', 'tanh' or an `AbstractSwitching`.
+            q_bar: (N,) the nominal configuration, rad (default: the reference's midpoint).
+            payload_bar: the nominal payload, kg.
+            c3: (N,) surface weights (default sqrt(B_bar_11 / B_bar_ii)).
+            leakage_damping: keep the leakage damping in the nominal model
+                (`jaxhydro.nominal.nominal_input_rows`).
+
+        Returns:
+            The `PISMC`.
+
+        Raises:
+            ValueError: poles, gammas, delta or q_bar out of range or of the wrong shape,
+                a reference with another number of joints, or a singular C B_bar.
         """
         n = plant.n_joints
         if reference.n_joints != n:
@@ -99,24 +126,63 @@ class PISMC(AbstractController):
     # --- derived matrices (cheap; XLA hoists them out of the loop) -------------
     @property
     def nominal(self):
-        """Full (A_bar (3N, 3N), B_bar (3N, N))."""
+        """The full nominal model: A_bar (3N, 3N) and B_bar (3N, N)."""
         return chain(self.a_bar_r, self.b_bar_r)
 
     @property
     def cb(self) -> Float[Array, "n n"]:
-        """C B_bar."""
+        """(N, N) C B_bar."""
         return self.c[:, 2::3] @ self.b_bar_r
 
     def omega(self, xd, jd):
+        """The feedforward Omega of (29).
+
+        Arguments:
+            xd: (3N,) desired state.
+            jd: (N,) desired motor jerk, rad/s^3.
+
+        Returns:
+            (N,) V.
+        """
         return feedforward(self.b_bar_inv, self.a_bar_r, xd, jd)
 
     def integrand(self, x, xd):
+        """eta' = C (A_bar + B_bar K) Z (32).
+
+        Arguments:
+            x: (3N,) plant state.
+            xd: (3N,) desired state.
+
+        Returns:
+            (N,) eta'.
+        """
         return matvec(self.integral_gain, x - xd)
 
     def sigma(self, x, xd, eta):
+        """The sliding variable sigma = C Z - eta (30).
+
+        Arguments:
+            x: (3N,) plant state.
+            xd: (3N,) desired state.
+            eta: (N,) integral state.
+
+        Returns:
+            (N,) sigma.
+        """
         return matvec(self.c, x - xd) - eta
 
     def law(self, x, xd, jd, xi):
+        """The control law (37).
+
+        Arguments:
+            x: (3N,) plant state.
+            xd: (3N,) desired state.
+            jd: (N,) desired motor jerk, rad/s^3.
+            xi: (N,) the integral state eta.
+
+        Returns:
+            The valve inputs (N,) V and a `ControlInfo` (sigma, rho).
+        """
         z = x - xd
         omega = self.omega(xd, jd)
         sigma = matvec(self.c, z) - xi
@@ -126,7 +192,17 @@ class PISMC(AbstractController):
         return u, ControlInfo(sigma=sigma, rho=rho)
 
     def sigma_rate(self, x, xdot, xd, xd_dot):
-        """sigma' = C (X' - Xd') - C (A_bar + B_bar K) Z, for the hitting condition (34)."""
+        """sigma' = C (X' - Xd') - C (A_bar + B_bar K) Z, for the hitting condition (34).
+
+        Arguments:
+            x: (3N,) plant state.
+            xdot: (3N,) its rate.
+            xd: (3N,) desired state.
+            xd_dot: (3N,) its rate.
+
+        Returns:
+            (N,) sigma'.
+        """
         return self.c @ (xdot - xd_dot) - self.integral_gain @ (x - xd)
 
 

@@ -32,11 +32,18 @@ from .utils import as_float, is_host_value
 
 
 def spd_solve(a: Float[Array, "n n"], b: Float[Array, "n ..."]) -> Float[Array, "n ..."]:
-    """Solve a x = b for symmetric positive definite `a` by Cholesky.
+    """Solve a x = b for a symmetric positive definite `a` by Cholesky.
 
     For n <= 6 the factorisation and both triangular solves are unrolled into
-    scalar operations (1.5-2x faster than a library solve under vmap, docs/model.md 3);
-    larger systems use `jax.scipy.linalg.cho_solve`.
+    scalar operations, which under vmap are elementwise work on the batch, faster
+    than a library solve per sample; larger systems use `jax.scipy.linalg.cho_solve`.
+
+    Arguments:
+        a: (n, n) symmetric positive definite matrix.
+        b: (n, ...) right-hand side.
+
+    Returns:
+        x, shaped like b.
     """
     n = a.shape[-1]
     if n > 6:
@@ -59,28 +66,64 @@ def spd_solve(a: Float[Array, "n n"], b: Float[Array, "n ..."]) -> Float[Array, 
 
 
 def saturate(u, u_max):
-    """The valve input limit |U| <= U_max (V); U_max = inf switches it off."""
+    """The valve input limit |U| <= U_max; U_max = inf switches it off.
+
+    Arguments:
+        u: commanded inputs, V.
+        u_max: the limit, V.
+
+    Returns:
+        The applied inputs, V.
+    """
     return jnp.clip(u, -u_max, u_max)
 
 
 class AbstractPlant(eqx.Module):
-    """What the rollout needs of a plant. State (3N,), input (N,) in V."""
+    """What the rollout needs of a plant: the base class of every plant.
+
+    The state is (3N,) (three per joint), the input (N,) valve commands in V. A subclass
+    implements `n_joints`, `rhs`, `joint_angles`, `load_pressure`, `supply_pressure` and
+    `input_limit`; the rollout runs it on the reference path (`Plant.rhs` on arrays).
+    """
 
     @property
     @abc.abstractmethod
-    def n_joints(self) -> int: ...
+    def n_joints(self) -> int:
+        """N, the number of joints."""
 
     @abc.abstractmethod
     def rhs(self, x: Float[Array, " 3n"], u: Float[Array, " n"]) -> Float[Array, " 3n"]:
-        """Xdot for the commanded input u (the valve limit is applied inside)."""
+        """The state's rate for the commanded input (the valve limit applied inside).
+
+        Arguments:
+            x: (3N,) state.
+            u: (N,) commanded valve inputs, V.
+
+        Returns:
+            (3N,) Xdot.
+        """
 
     @abc.abstractmethod
     def joint_angles(self, x) -> Float[Array, " n"]:
-        """q (rad) from the state."""
+        """The joint angles q of a state.
+
+        Arguments:
+            x: (3N,) state.
+
+        Returns:
+            (N,) rad.
+        """
 
     @abc.abstractmethod
     def load_pressure(self, x) -> Float[Array, " n"]:
-        """P_L (Pa) from the state."""
+        """The load pressures P_L of a state.
+
+        Arguments:
+            x: (3N,) state.
+
+        Returns:
+            (N,) Pa.
+        """
 
     @property
     @abc.abstractmethod
@@ -94,11 +137,21 @@ class AbstractPlant(eqx.Module):
 
 
 class Plant(AbstractPlant):
-    """The integrated electrohydraulic manipulator (16).
+    """The integrated electrohydraulic manipulator (16): an arm on one actuator per joint.
 
-    arm: the linkage and payload. actuators: one per joint.
-    gravity: (3,) m/s^2, world gravity vector. u_max: V, valve input limit
-    (inf switches it off).
+    The state X (3N,) stacks [thm_i, thm_i', thm_i''] per joint (motor rad, rad/s,
+    rad/s^2), q = n_g thm. `jaxhydro.default_plant` builds the default one; the
+    attributes are the constructor's keyword arguments.
+
+    Attributes:
+        arm: the linkage and its payload (`Arm`).
+        actuators: one per joint (`Actuators` of N entries).
+        gravity: (3,) world gravity vector, m/s^2.
+        u_max: valve input limit, V, in (0, inf] (inf switches it off).
+
+    Raises:
+        ValueError: actuators that do not match the arm's joints, a non-finite gravity, or
+            u_max <= 0.
     """
 
     arm: Arm
@@ -121,29 +174,47 @@ class Plant(AbstractPlant):
 
     @property
     def n_joints(self) -> int:
+        """N, the number of joints."""
         return self.arm.n_joints
 
     @property
     def n_g(self):
+        """(N,) inverse gear ratios, q = n_g thm."""
         return self.actuators.n_g
 
     @property
     def supply_pressure(self):
+        """(N,) Ps, Pa."""
         return self.actuators.Ps
 
     @property
     def input_limit(self):
+        """U_max, V."""
         return self.u_max
 
     def with_payload(self, payload) -> Plant:
-        """The same plant carrying `payload` kg (>= 0) at the tool."""
+        """The same plant with another payload at the tool.
+
+        Arguments:
+            payload: kg, >= 0 (may be traced, e.g. under `jax.vmap`).
+
+        Returns:
+            A new `Plant`.
+        """
         _checks.check_nonnegative("payload", payload, "kg")
         return eqx.tree_at(
             lambda p: p.arm.payload, self, jnp.asarray(payload, dtype=self.arm.payload.dtype)
         )
 
     def split(self, x):
-        """(thm, thm', thm'') each (N,) from the state (3N,)."""
+        """The motor angles, speeds and accelerations of a state.
+
+        Arguments:
+            x: (3N,) state.
+
+        Returns:
+            thm (N,) rad, thm' (N,) rad/s and thm'' (N,) rad/s^2.
+        """
         _checks.check_shape("x", x, (3 * self.n_joints,))
         xs = x.reshape(self.n_joints, 3)
         return xs[:, 0], xs[:, 1], xs[:, 2]
@@ -166,7 +237,15 @@ class Plant(AbstractPlant):
         return j_tot, drift, p_load
 
     def motor_jerk(self, x, u) -> Float[Array, " n"]:
-        """thm''' (rad/s^3) of (16)."""
+        """The motor jerks thm''' of (16).
+
+        Arguments:
+            x: (3N,) state.
+            u: (N,) commanded valve inputs, V (the limit is applied here).
+
+        Returns:
+            (N,) rad/s^3.
+        """
         j_tot, drift, p_load = self._input_row_terms(x)
         u = saturate(u, self.u_max)
         return spd_solve(j_tot, drift + self.actuators.Jm * self.actuators.input_gain(p_load, u) * u)
@@ -178,9 +257,16 @@ class Plant(AbstractPlant):
         return jnp.stack([thm_d, thm_dd, jerk], axis=-1).reshape(-1)
 
     def drift_and_input_matrix(self, x, u):
-        """(f_r (N,), B_r (N, N)): thm''' = f_r(X) + B_r(X, U, xi) sat(U).
+        """The drift and the input matrix of the motor jerks: thm''' = f_r(X) + B_r(X, U, xi) sat(U).
 
         B_r depends on U only through sgn(U) (and on P_L), docs/model.md 3.
+
+        Arguments:
+            x: (3N,) state.
+            u: (N,) valve inputs, V (only their signs matter).
+
+        Returns:
+            f_r (N,) rad/s^3 and B_r (N, N) rad/(s^3 V).
         """
         j_tot, drift, p_load = self._input_row_terms(x)
         b = self.actuators.input_gain(p_load, saturate(u, self.u_max))
@@ -196,8 +282,16 @@ class Plant(AbstractPlant):
 
     # --- the physical form (states thm, thm', P_L), docs/model.md 2 -------------------
     def physical_rhs(self, y, u):
-        """d/dt of y = [thm_i, thm_i', P_L,i] per joint (3N,), the actuator in its
-        physical form coupled to the arm: a second way to the same motion as (16)."""
+        """The rate of y = [thm_i, thm_i', P_L,i] per joint: the actuators in their physical
+        form coupled to the arm, a second way to the same motion as (16).
+
+        Arguments:
+            y: (3N,) physical state (motor angle rad, speed rad/s, load pressure Pa per joint).
+            u: (N,) commanded valve inputs, V.
+
+        Returns:
+            (3N,) dy/dt.
+        """
         act, ng = self.actuators, self.n_g
         ys = y.reshape(self.n_joints, 3)
         thm, thm_d, p_load = ys[:, 0], ys[:, 1], ys[:, 2]
@@ -213,10 +307,16 @@ class Plant(AbstractPlant):
 
 
 class LinearPlant(AbstractPlant):
-    """Xdot = A X + B sat(U): e.g. the nominal model itself (docs/model.md 4).
+    """A linear plant Xdot = A X + B sat(U): e.g. the nominal model itself (docs/model.md 4).
 
-    A: (3N, 3N), B: (3N, N), n_g: (N,) for q = n_g thm, u_max: V.
-    It has no hydraulics: its load pressure is 0 and its supply unbounded.
+    It has no hydraulics: its load pressure is 0 and its supply unbounded. The rollout
+    runs it on the reference path.
+
+    Attributes:
+        A: (3N, 3N) state matrix.
+        B: (3N, N) input matrix, per V.
+        n_g: (N,) inverse gear ratios, q = n_g thm.
+        u_max: valve input limit, V (default inf: none).
     """
 
     A: Float[Array, "m m"] = eqx.field(converter=as_float)
@@ -256,13 +356,25 @@ ARM_SYMBOLS = ("d1", "Izz1", "m2", "l2", "lc2", "m3", "l3", "lc3")
 
 
 def default_plant(payload=0.0, **overrides) -> Plant:
-    """The default 3-DOF hydraulic arm of docs/model.md 1-2 carrying `payload` kg.
+    """The default 3-DOF hydraulic arm of docs/model.md 1-2.
 
-    Any docs/model.md symbol may be overridden by name: arm symbols (d1, Izz1, m2,
-    l2, lc2, m3, l3, lc3), actuator symbols (beta_e, Vt, Dm, Jm, Bm, Kt, G,
-    Gn, n_g, Cd, w, rho, Ps, Kv; a scalar applies to every joint, an (3,)
-    array gives one value per joint), `U_max` (V; inf switches the limit off)
-    and `g` (m/s^2). Example: ``default_plant(payload=10.0, beta_e=0.8e9, m2=14.0)``.
+    Example: ``default_plant(payload=10.0, beta_e=0.8e9, m2=14.0)``.
+
+    Arguments:
+        payload: point mass at the tool, kg (>= 0).
+        **overrides: any docs/model.md symbol by name: the arm's (d1, Izz1, m2, l2, lc2,
+            m3, l3, lc3; m, kg, kg m^2), the actuators' (beta_e, Vt, Dm, Jm, Bm, Kt, G, Gn,
+            n_g, Cd, w, rho, Ps, Kv; a scalar applies to every joint, a (3,) array gives
+            one value per joint), `U_max` (V; inf switches the limit off) and `g`
+            (m/s^2, along -z).
+
+    Returns:
+        The `Plant`. Parameters given as Python numbers stay NumPy arrays, concrete
+        inside `jax.jit`.
+
+    Raises:
+        TypeError: an unknown symbol.
+        ValueError: a value outside its physical range.
     """
     allowed = set(ARM_SYMBOLS) | set(ACTUATOR_SYMBOLS) | {"U_max", "u_max", "g"}
     unknown = set(overrides) - allowed
@@ -285,32 +397,75 @@ def default_plant(payload=0.0, **overrides) -> Plant:
 
 # --- plain-array functional API (jit-, vmap- and grad-able as is) --------------
 def mass_matrix(plant: Plant, q) -> Float[Array, "n n"]:
-    """M(q, xi), kg m^2 (docs/model.md 1)."""
+    """The arm's mass matrix M(q, xi) (docs/model.md 1), payload included.
+
+    Arguments:
+        plant: a `Plant`.
+        q: (N,) joint angles, rad.
+
+    Returns:
+        (N, N) kg m^2.
+    """
     _checks.check_shape("q", q, (plant.n_joints,))
     return arm_lib.mass_matrix(plant.arm, q)
 
 
 def gravity(plant: Plant, q) -> Float[Array, " n"]:
-    """g(q, xi), N m (docs/model.md 1)."""
+    """The gravity torques g(q, xi) (docs/model.md 1).
+
+    Arguments:
+        plant: a `Plant`.
+        q: (N,) joint angles, rad.
+
+    Returns:
+        (N,) N m.
+    """
     _checks.check_shape("q", q, (plant.n_joints,))
     return arm_lib.gravity_torque(plant.arm, q, plant.gravity)
 
 
 def inverse_dynamics(plant: Plant, q, qd, qdd) -> Float[Array, " n"]:
-    """T = M q'' + D + g, N m (1)."""
+    """The joint torques T = M q'' + D + g of (1).
+
+    Arguments:
+        plant: a `Plant`.
+        q: (N,) joint angles, rad.
+        qd: (N,) joint speeds, rad/s.
+        qdd: (N,) joint accelerations, rad/s^2.
+
+    Returns:
+        (N,) N m.
+    """
     for name, v in (("q", q), ("qd", qd), ("qdd", qdd)):
         _checks.check_shape(name, v, (plant.n_joints,))
     return arm_lib.inverse_dynamics(plant.arm, q, qd, qdd, plant.gravity)
 
 
 def plant_rhs(plant: AbstractPlant, x, u) -> Float[Array, " 3n"]:
-    """Xdot = f(X, U) of (16); the valve limit applies to u (V)."""
+    """The plant's state rate Xdot = f(X, U) of (16).
+
+    Arguments:
+        plant: any `AbstractPlant`.
+        x: (3N,) state.
+        u: (N,) commanded valve inputs, V (the valve limit applies).
+
+    Returns:
+        (3N,) Xdot.
+    """
     _checks.check_shape("x", x, (3 * plant.n_joints,))
     _checks.check_shape("u", u, (plant.n_joints,))
     return plant.rhs(x, u)
 
 
 def load_pressure(plant: AbstractPlant, x) -> Float[Array, " n"]:
-    """P_L (Pa) recovered from the state (docs/model.md 2)."""
+    """The load pressures P_L recovered from the state (docs/model.md 2).
+
+    Arguments:
+        plant: any `AbstractPlant`.
+        x: (3N,) state.
+
+    Returns:
+        (N,) Pa.
+    """
     _checks.check_shape("x", x, (3 * plant.n_joints,))
     return plant.load_pressure(x)

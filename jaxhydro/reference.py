@@ -21,7 +21,13 @@ def _as_float(x):
 
 
 class CycloidalReference(eqx.Module):
-    """q_start, q_goal: (N,) rad; duration tau: s."""
+    """The cycloidal point-to-point motion (41)-(42) from q_start to q_goal in `duration`.
+
+    Attributes:
+        q_start: (N,) joint angles at t = 0, rad.
+        q_goal: (N,) joint angles from t = duration on, rad.
+        duration: tau, s (> 0).
+    """
 
     q_start: Float[Array, " n"] = eqx.field(converter=_as_float)
     q_goal: Float[Array, " n"] = eqx.field(converter=_as_float)
@@ -37,6 +43,7 @@ class CycloidalReference(eqx.Module):
 
     @property
     def n_joints(self) -> int:
+        """N, the number of joints."""
         return self.q_start.shape[0]
 
     @property
@@ -50,12 +57,18 @@ class CycloidalReference(eqx.Module):
         return 0.5 * (self.q_start + self.q_goal)
 
     # Both evaluations are jitted: called eagerly (a design, the initial state, a study's
-    # times), each of their ~25 operations would otherwise compile a program of its own
-    # for each shape of t (`jaxhydro reproduce`: ~50 compilations, ~2 s); under a trace
-    # the jitted call is inlined.
+    # times), each of their operations would otherwise compile a program of its own for
+    # each shape of t; under a trace the jitted call is inlined.
     @eqx.filter_jit
     def __call__(self, t):
-        """(q, q', q'', q''') at time t (s), each (N,): rad, rad/s, rad/s^2, rad/s^3."""
+        """The reference and its derivatives at a time.
+
+        Arguments:
+            t: time, s.
+
+        Returns:
+            q, q', q'' and q''' at t, each (N,): rad, rad/s, rad/s^2, rad/s^3.
+        """
         tau = self.duration
         delta = self.q_goal - self.q_start
         moving = (t >= 0) & (t < tau)
@@ -69,7 +82,15 @@ class CycloidalReference(eqx.Module):
 
     @eqx.filter_jit
     def motor_state(self, t, n_g):
-        """(Xd (3N,), thm_d''' (N,)): the desired state in motor coordinates thm = q / n_g."""
+        """The desired state in motor coordinates thm = q / n_g.
+
+        Arguments:
+            t: time, s.
+            n_g: (N,) inverse gear ratios.
+
+        Returns:
+            Xd (3N,) and thm_d''' (N,) rad/s^3 at t.
+        """
         q, qd, qdd, qddd = self(t)
         xd = jnp.stack([q, qd, qdd], axis=-1) / n_g[:, None]
         return xd.reshape(-1), qddd / n_g

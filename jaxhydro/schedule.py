@@ -29,15 +29,34 @@ def _inexact(a) -> bool:
 
 
 def check_knots(knots, where: str = "knots") -> None:
-    """Raise ValueError unless `knots` (concrete) are at least 2 finite, strictly increasing times (s)."""
+    """Check a schedule's knot times.
+
+    Arguments:
+        knots: concrete times, s.
+        where: what the error message names.
+
+    Raises:
+        ValueError: unless there are at least 2 finite, strictly increasing times.
+    """
     k = np.asarray(knots, dtype=float)
     if k.ndim != 1 or len(k) < 2 or not np.all(np.isfinite(k)) or not np.all(np.diff(k) > 0):
         raise ValueError(f"{where} must be at least 2 finite, strictly increasing times (s), got {k.tolist()}")
 
 
 class Scheduled(AbstractController):
-    """knots (K,) s, strictly increasing, K >= 2; designs: a controller whose array
-    leaves carry a leading knot axis (K): the design in force at each knot."""
+    """A controller designed at K knot times, its designed arrays interpolated linearly in time.
+
+    `Scheduled.stack` builds one from a list of controllers.
+
+    Arguments:
+        knots: (K,) times, s, strictly increasing, K >= 2.
+        designs: a controller whose array leaves carry a leading knot axis (K): the design
+            in force at each knot (e.g. `jax.vmap` of `PISMC.design`).
+
+    Raises:
+        TypeError: `designs` is not a controller (or is itself a schedule).
+        ValueError: bad knots, or an array of `designs` without the knot axis.
+    """
 
     knots: Float[Array, " k"]
     designs: AbstractController
@@ -57,7 +76,15 @@ class Scheduled(AbstractController):
 
     @classmethod
     def stack(cls, knots, controllers) -> Scheduled:
-        """The schedule of a list of controllers of one kind, one per knot."""
+        """The schedule of a list of controllers of one kind, one per knot.
+
+        Arguments:
+            knots: (K,) times, s.
+            controllers: K controllers of the same kind and structure.
+
+        Returns:
+            The `Scheduled` controller.
+        """
         if len(controllers) != len(knots):
             raise ValueError(f"one controller per knot: {len(knots)} knots, {len(controllers)} controllers")
         static = eqx.filter(controllers[0], _inexact, inverse=True)
@@ -65,7 +92,14 @@ class Scheduled(AbstractController):
         return cls(knots, eqx.combine(stacked, static))
 
     def weights(self, t) -> Float[Array, " k"]:
-        """The knots' interpolation weights at t (two neighbours, summing to 1)."""
+        """The knots' interpolation weights at a time (two neighbours, summing to 1).
+
+        Arguments:
+            t: time, s.
+
+        Returns:
+            (K,) weights.
+        """
         kn = self.knots
         i = jnp.clip(jnp.searchsorted(kn, t, side="right") - 1, 0, kn.shape[0] - 2)
         w = jnp.clip((t - kn[i]) / (kn[i + 1] - kn[i]), 0.0, 1.0)
@@ -73,11 +107,23 @@ class Scheduled(AbstractController):
         return jnp.where(idx == i, 1.0 - w, 0.0) + jnp.where(idx == i + 1, w, 0.0)
 
     def at(self, t) -> AbstractController:
-        """The design in force at t: each array the weighted sum of its knots' values
-        (elementwise products, no gather: reverse mode needs no scatter per step)."""
+        """The design in force at a time: each array the weighted sum of its knots' values
+        (elementwise products, no gather: reverse mode needs no scatter per step).
+
+        Arguments:
+            t: time, s.
+
+        Returns:
+            A controller of the designs' kind, with fixed gains.
+        """
         w = self.weights(jnp.asarray(t, self.knots.dtype))
         mix = lambda a: jnp.tensordot(w.astype(a.dtype), a, axes=1) if _inexact(a) else a
         return jax.tree_util.tree_map(mix, self.designs)
 
     def law(self, x, xd, jd, xi):
+        """Not defined: the law depends on time, so ask `at(t)` for the design in force.
+
+        Raises:
+            TypeError: always.
+        """
         raise TypeError("a Scheduled controller's law depends on time: use controller.at(t).law(...)")

@@ -16,18 +16,40 @@ from . import _checks
 
 
 def safe_norm(x, axis=-1):
-    """||x||_2 with a finite (zero) gradient at x = 0."""
+    """The 2-norm with a finite (zero) gradient at x = 0.
+
+    Arguments:
+        x: array.
+        axis: the axis reduced.
+
+    Returns:
+        ||x||_2 along `axis`.
+    """
     s = jnp.sum(x * x, axis=axis)
     nz = s > 0
     return jnp.where(nz, jnp.sqrt(jnp.where(nz, s, 1.0)), 0.0)
 
 
 class AbstractSwitching(eqx.Module):
+    """The base class of a switching function s(sigma) of PISMC's law (37).
+
+    A subclass implements `__call__`; one with a boundary layer also `width`.
+    """
+
     @abc.abstractmethod
-    def __call__(self, sigma): ...
+    def __call__(self, sigma):
+        """s(sigma).
+
+        Arguments:
+            sigma: (N,) the sliding variable.
+
+        Returns:
+            (N,) s(sigma).
+        """
 
     @property
     def width(self):
+        """The boundary-layer width delta, in units of sigma (0: none)."""
         return jnp.zeros(())
 
 
@@ -40,7 +62,11 @@ class UnitVector(AbstractSwitching):
 
 
 class BoundaryLayer(AbstractSwitching):
-    """sigma / (||sigma|| + delta): smooth, linear gain 1/delta inside the layer."""
+    """sigma / (||sigma|| + delta): smooth, a linear gain 1/delta inside the layer (the default).
+
+    Attributes:
+        delta: the boundary-layer width, in units of sigma (> 0).
+    """
 
     delta: jnp.ndarray = eqx.field(converter=lambda d: jnp.asarray(d, dtype=float))
 
@@ -56,7 +82,11 @@ class BoundaryLayer(AbstractSwitching):
 
 
 class Tanh(AbstractSwitching):
-    """tanh(sigma / delta), component-wise."""
+    """tanh(sigma / delta), component-wise.
+
+    Attributes:
+        delta: the width, in units of sigma (> 0).
+    """
 
     delta: jnp.ndarray = eqx.field(converter=lambda d: jnp.asarray(d, dtype=float))
 
@@ -72,7 +102,18 @@ class Tanh(AbstractSwitching):
 
 
 def make_switching(kind, delta) -> AbstractSwitching:
-    """An instance, or a name: 'boundary' (default), 'unit', 'tanh'."""
+    """A switching function from a name or an instance.
+
+    Arguments:
+        kind: 'boundary', 'unit', 'tanh' or an `AbstractSwitching` (returned as is).
+        delta: the width for 'boundary' and 'tanh'.
+
+    Returns:
+        An `AbstractSwitching`.
+
+    Raises:
+        ValueError: an unknown name.
+    """
     if isinstance(kind, AbstractSwitching):
         return kind
     table = {"boundary": lambda: BoundaryLayer(delta), "unit": UnitVector, "tanh": lambda: Tanh(delta)}

@@ -186,7 +186,8 @@ def simulate(
         save_every: keep every k-th sample in the result's arrays (`summary` covers all).
         solver: a diffrax solver; default RK4 (sampled) or Tsit5 with a PID step-size
             controller that steps onto the reference's breakpoints (continuous).
-        rtol, atol: the adaptive solver's tolerances (continuous mode).
+        rtol: the adaptive solver's relative tolerance (continuous mode).
+        atol: the adaptive solver's absolute tolerance (continuous mode).
         max_error: a tracking error beyond this (rad) stops the run (`Status.DIVERGED`).
         checkpoint: rematerialise the loop in about sqrt(n) segments in reverse mode
             (memory sublinear in the horizon, one more forward pass).

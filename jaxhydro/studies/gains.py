@@ -24,7 +24,17 @@ GAIN_KEYS = {"pismc": ("poles", "gammas", "delta", "c3"), "ijc": ("poles",)}
 
 
 def load(path) -> dict:
-    """Read and check a gains file; returns the dict (with 'controller')."""
+    """Read and check a gains file.
+
+    Arguments:
+        path: the JSON file (what `jaxhydro tune` writes).
+
+    Returns:
+        The gains as a dict, with "controller".
+
+    Raises:
+        ValueError: a missing file, invalid JSON or a bad entry.
+    """
     path = pathlib.Path(path)
     if not path.is_file():
         raise ValueError(f"gains file {str(path)!r} does not exist")
@@ -36,7 +46,14 @@ def load(path) -> dict:
 
 
 def load_by_controller(paths) -> dict:
-    """Several gains files (the CLI's repeated --gains) as {controller: gains}."""
+    """Several gains files (the CLI's repeated --gains).
+
+    Arguments:
+        paths: gains files, or None.
+
+    Returns:
+        controller name -> gains.
+    """
     out = {}
     for path in paths or []:
         g = load(path)
@@ -45,6 +62,18 @@ def load_by_controller(paths) -> dict:
 
 
 def check(gains: dict, where: str = "gains") -> dict:
+    """Check a gains dict: a known controller, known keys, one value per knot where scheduled.
+
+    Arguments:
+        gains: the gains.
+        where: what the error messages name.
+
+    Returns:
+        The same dict.
+
+    Raises:
+        ValueError: a bad entry.
+    """
     if not isinstance(gains, dict) or gains.get("controller") not in CONTROLLERS:
         raise ValueError(f"{where}: 'controller' must be one of {sorted(CONTROLLERS)}")
     name = gains["controller"]
@@ -63,7 +92,20 @@ def check(gains: dict, where: str = "gains") -> dict:
 
 
 def design(name: str, plant, reference, gains: dict | None = None):
-    """Design controller `name` ('pismc' or 'ijc') on the nominal `plant`, with `gains` if given."""
+    """Design a controller on the nominal plant, with gains from a file if given.
+
+    Arguments:
+        name: "pismc" or "ijc".
+        plant: the nominal `Plant`.
+        reference: the reference motion.
+        gains: the gains (a dict from `load`), or None for the defaults.
+
+    Returns:
+        The designed controller, a `jaxhydro.Scheduled` for scheduled gains.
+
+    Raises:
+        ValueError: an unknown controller, or gains for another one.
+    """
     if name not in CONTROLLERS:
         raise ValueError(f"unknown controller {name!r}; choose from {sorted(CONTROLLERS)}")
     kw = {}
@@ -79,8 +121,14 @@ def design(name: str, plant, reference, gains: dict | None = None):
 
 
 def per_knot(gains: dict):
-    """(knots, [one gains dict per knot]) of gains (no 'controller' key) with "knots";
-    (None, None) for fixed gains."""
+    """Split scheduled gains into one gains dict per knot.
+
+    Arguments:
+        gains: the gains without their "controller" key.
+
+    Returns:
+        The knots and one gains dict per knot; (None, None) for fixed gains.
+    """
     if "knots" not in gains:
         return None, None
     knots = [float(t) for t in gains["knots"]]

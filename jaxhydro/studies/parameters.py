@@ -28,7 +28,16 @@ from ..plant import ARM_SYMBOLS, Plant
 
 @dataclasses.dataclass(frozen=True)
 class Parameter:
-    """A variable of the plant: unit, physical range (lo, lo_open, hi) and kind."""
+    """A variable of the plant a study may vary.
+
+    Attributes:
+        name: its symbol ("payload", "beta_e", ...).
+        unit: its unit.
+        lo: the lower end of its physical range (None: unbounded).
+        lo_open: whether `lo` itself is excluded.
+        hi: the upper end (None: unbounded).
+        kind: "actuator" (per joint), "arm", "payload", "u_max" or "g".
+    """
 
     name: str
     unit: str
@@ -39,15 +48,24 @@ class Parameter:
 
     @property
     def per_joint(self) -> bool:
+        """Whether the parameter has one value per joint (the actuator symbols)."""
         return self.kind == "actuator"
 
     def interval(self) -> str:
+        """The physical range in interval notation, e.g. "(0, inf)"."""
         left = "-inf" if self.lo is None else f"{self.lo:g}"
         right = "inf" if self.hi is None else f"{self.hi:g}"
         return ("(" if self.lo_open or self.lo is None else "[") + left + ", " + right + ("]" if self.hi is not None else ")")
 
     def physical(self, v) -> np.ndarray:
-        """Elementwise: is v inside the physical range?"""
+        """Whether values lie inside the physical range.
+
+        Arguments:
+            v: values.
+
+        Returns:
+            A bool array shaped like v.
+        """
         v = np.asarray(v, dtype=float)
         ok = np.isfinite(v)
         if self.lo is not None:
@@ -69,6 +87,17 @@ PARAMETERS: dict[str, Parameter] = {
 
 
 def get(name: str) -> Parameter:
+    """The `Parameter` of a name.
+
+    Arguments:
+        name: a symbol `jaxhydro.default_plant` accepts.
+
+    Returns:
+        Its `Parameter`.
+
+    Raises:
+        ValueError: an unknown name.
+    """
     if name not in PARAMETERS:
         raise ValueError(f"unknown plant parameter {name!r}; the parameters are {sorted(PARAMETERS)}")
     return PARAMETERS[name]
@@ -83,7 +112,17 @@ def _arm_symbols(arm) -> dict:
 
 
 def check_plant(plant: Plant, names) -> None:
-    """Raise ValueError if `plant` cannot carry the parameters `names`."""
+    """Check that a plant can carry some parameters.
+
+    Arguments:
+        plant: the nominal plant.
+        names: parameter names.
+
+    Raises:
+        TypeError: the plant is not a `jaxhydro.Plant`.
+        ValueError: an unknown name, an arm symbol on an arm other than the default
+            anthropomorphic one, or `g` where gravity is not along -z.
+    """
     if not isinstance(plant, Plant):
         raise TypeError(f"the nominal plant must be a jaxhydro.Plant, got {type(plant).__name__}")
     for name in names:
@@ -106,7 +145,15 @@ def check_plant(plant: Plant, names) -> None:
 
 
 def nominal(plant: Plant, name: str):
-    """The plant's value of `name`: (N,) for actuator symbols, () otherwise."""
+    """A parameter's value on a plant.
+
+    Arguments:
+        plant: the plant.
+        name: the parameter.
+
+    Returns:
+        (N,) for actuator symbols, () otherwise, in the parameter's unit.
+    """
     kind = get(name).kind
     if kind == "actuator":
         return getattr(plant.actuators, name)
@@ -120,7 +167,15 @@ def nominal(plant: Plant, name: str):
 
 
 def apply(plant: Plant, values: dict) -> Plant:
-    """`plant` with the parameters in `values` (name -> value) replaced."""
+    """A plant with some parameters replaced (traceable: under `jax.vmap` it builds a batch).
+
+    Arguments:
+        plant: the nominal plant.
+        values: name -> new value (an actuator symbol's scalar applies to every joint).
+
+    Returns:
+        The new `Plant`.
+    """
     arm = plant.arm
     arm_kw = {k: v for k, v in values.items() if PARAMETERS[k].kind == "arm"}
     if arm_kw:

@@ -58,6 +58,14 @@ def _draw_all(key, idx, specs):
 
 @dataclasses.dataclass(frozen=True)
 class Distribution:
+    """The base class of a parameter's distribution (`Uniform`, `Normal`, `LogNormal`).
+
+    Attributes:
+        relative: draw a factor on the nominal plant's value instead of the value itself.
+        per_joint: draw one value per joint (actuator symbols only) instead of one shared
+            by every joint.
+    """
+
     relative: bool = False
     per_joint: bool = False
 
@@ -71,18 +79,31 @@ class Distribution:
         object.__setattr__(self, "per_joint", bool(per_joint))
 
     def draw(self, key, shape):
-        """Samples in the distribution's own units (a factor when relative)."""
+        """Samples in the distribution's own units (a factor where relative).
+
+        Arguments:
+            key: a `jax.random` key.
+            shape: the samples' shape.
+
+        Returns:
+            An array of `shape`.
+        """
         raise NotImplementedError
 
     def support(self) -> tuple[float, float]:
-        """The box a worst-case search stays in (own units)."""
+        """The interval a worst-case search stays in, in the distribution's own units.
+
+        Returns:
+            (low, high).
+        """
         raise NotImplementedError
 
     def spread(self) -> float:
-        """Standard deviation (own units)."""
+        """The standard deviation, in the distribution's own units."""
         raise NotImplementedError
 
     def to_json(self) -> dict:
+        """The distribution as a JSON object: {"dist": kind, its numbers, relative, per_joint}."""
         d = {"dist": self.kind}
         d.update({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
         return d
@@ -90,7 +111,17 @@ class Distribution:
 
 @dataclasses.dataclass(frozen=True)
 class Uniform(Distribution):
-    """Uniform on [low, high]."""
+    """Uniform on [low, high].
+
+    Arguments:
+        low: the lower end.
+        high: the upper end (> low).
+        relative: draw a factor on the nominal value.
+        per_joint: one draw per joint (actuator symbols only).
+
+    Raises:
+        ValueError: a non-finite number, or low >= high.
+    """
 
     low: float = 0.0
     high: float = 1.0
@@ -113,7 +144,17 @@ class Uniform(Distribution):
 
 @dataclasses.dataclass(frozen=True)
 class Normal(Distribution):
-    """Normal with mean and standard deviation std (>= 0)."""
+    """Normal with a mean and a standard deviation; its support is mean +- 3 std.
+
+    Arguments:
+        mean: the mean.
+        std: the standard deviation (>= 0).
+        relative: draw a factor on the nominal value.
+        per_joint: one draw per joint (actuator symbols only).
+
+    Raises:
+        ValueError: a non-finite number, or std < 0.
+    """
 
     mean: float = 0.0
     std: float = 1.0
@@ -136,7 +177,17 @@ class Normal(Distribution):
 
 @dataclasses.dataclass(frozen=True)
 class LogNormal(Distribution):
-    """median * exp(sigma Z), Z standard normal (sigma >= 0: the std of the log)."""
+    """Log-normal: median * exp(sigma Z), Z standard normal; its support is median exp(+-3 sigma).
+
+    Arguments:
+        median: the median (> 0).
+        sigma: the standard deviation of the log (>= 0).
+        relative: draw a factor on the nominal value.
+        per_joint: one draw per joint (actuator symbols only).
+
+    Raises:
+        ValueError: a non-finite number, median <= 0, or sigma < 0.
+    """
 
     median: float = 1.0
     sigma: float = 0.1
@@ -165,6 +216,19 @@ DISTRIBUTIONS = {d.kind: d for d in (Uniform, Normal, LogNormal)}
 
 
 def distribution_from_json(name: str, spec) -> Distribution:
+    """A distribution from its JSON object.
+
+    Arguments:
+        name: the parameter's name (for the error messages).
+        spec: {"dist": "uniform" | "normal" | "lognormal", its numbers, "relative",
+            "per_joint"}.
+
+    Returns:
+        The `Distribution`.
+
+    Raises:
+        ValueError: an unknown distribution, a missing or unknown key, or a bad number.
+    """
     if not isinstance(spec, dict):
         raise ValueError(f"uncertainty[{name!r}] must be an object like {{'dist': 'uniform', ...}}, got {spec!r}")
     kind = spec.get("dist")
@@ -186,7 +250,19 @@ def distribution_from_json(name: str, spec) -> Distribution:
 
 
 class Uncertainty:
-    """A set of independent parameter distributions: name -> `Distribution`."""
+    """A set of independent parameter distributions: which plant parameters vary, and how.
+
+    Example: ``Uncertainty(payload=Uniform(0, 10), beta_e=Uniform(0.9, 1.1, relative=True))``.
+
+    Arguments:
+        dists: name -> `Distribution` (a dict; or give them as keywords).
+        **kw: name -> `Distribution`.
+
+    Raises:
+        ValueError: no parameter, an unknown parameter, or `per_joint` on a parameter that
+            is not an actuator symbol.
+        TypeError: a value that is not a `Distribution`.
+    """
 
     def __init__(self, dists: dict | None = None, **kw):
         dists = dict(dists or {}, **kw)
@@ -208,7 +284,18 @@ class Uncertainty:
 
     @classmethod
     def from_json(cls, spec) -> Uncertainty:
-        """From a dict, a JSON string or a path to a JSON file (the CLI's --uncertainty)."""
+        """An uncertainty from its JSON form (the CLI's --uncertainty).
+
+        Arguments:
+            spec: a dict, a JSON string or a path to a JSON file: name -> distribution
+                object (see `distribution_from_json`).
+
+        Returns:
+            The `Uncertainty`.
+
+        Raises:
+            ValueError: a missing file, invalid JSON, or a bad entry.
+        """
         if isinstance(spec, (str, pathlib.Path)) and not str(spec).lstrip().startswith("{"):
             path = pathlib.Path(spec)
             if not path.is_file():
@@ -226,10 +313,12 @@ class Uncertainty:
         return cls({name: distribution_from_json(name, d) for name, d in spec.items()})
 
     def to_json(self) -> dict:
+        """The uncertainty as a JSON object, what `from_json` reads."""
         return {name: d.to_json() for name, d in self.dists.items()}
 
     @property
     def names(self) -> list[str]:
+        """The varying parameters' names, sorted."""
         return list(self.dists)
 
     def __repr__(self):
@@ -240,8 +329,16 @@ class Uncertainty:
 
     # --- in the plant's units --------------------------------------------------
     def draws(self, key, indices, plant) -> dict[str, np.ndarray]:
-        """The distributions' own variables for samples `indices` (K,): (K, N) for
-        per_joint parameters, (K,) for the others (a factor where relative)."""
+        """The distributions' own variables for some samples (a factor where relative).
+
+        Arguments:
+            key: a `jax.random` key (the study's seed).
+            indices: (K,) sample indices: sample i's draws depend on i alone.
+            plant: the nominal `Plant`.
+
+        Returns:
+            name -> (K, N) for per_joint parameters, (K,) for the others.
+        """
         parameters.check_plant(plant, self.names)
         idx = jnp.asarray(np.asarray(indices, dtype=np.uint32))
         specs = tuple(
@@ -251,8 +348,16 @@ class Uncertainty:
         return {name: np.asarray(v, dtype=float) for name, v in zip(self.dists, _draw_all(key, idx, specs))}
 
     def values(self, draws: dict, plant) -> dict:
-        """Parameter values in the plant's units from the draws (traceable): (..., N) for
-        actuator symbols (a shared draw broadcast over the joints), (...) otherwise."""
+        """Parameter values in the plant's units from the draws (traceable).
+
+        Arguments:
+            draws: name -> the distributions' own variables (as `draws` returns them).
+            plant: the nominal `Plant`.
+
+        Returns:
+            name -> (..., N) for actuator symbols (a shared draw broadcast over the joints),
+            (...) otherwise.
+        """
         out = {}
         for name, d in self.dists.items():
             nom = jnp.asarray(parameters.nominal(plant, name))
@@ -263,12 +368,28 @@ class Uncertainty:
         return out
 
     def sample(self, key, indices, plant) -> dict[str, np.ndarray]:
-        """Values of samples `indices` (K,), in the plant's units: (K, N) for actuator
-        symbols, (K,) for the others."""
+        """Parameter values of some samples, in the plant's units.
+
+        Arguments:
+            key: a `jax.random` key.
+            indices: (K,) sample indices.
+            plant: the nominal `Plant`.
+
+        Returns:
+            name -> (K, N) for actuator symbols, (K,) for the others.
+        """
         return {n: np.asarray(v) for n, v in self.values(self.draws(key, indices, plant), plant).items()}
 
     def draws_of(self, values: dict, plant) -> dict[str, np.ndarray]:
-        """The inverse of `values` (for samples read back from disk)."""
+        """The draws of parameter values: the inverse of `values` (for samples read back from disk).
+
+        Arguments:
+            values: name -> values in the plant's units.
+            plant: the nominal `Plant`.
+
+        Returns:
+            name -> draws.
+        """
         out = {}
         for name, d in self.dists.items():
             v = np.asarray(values[name], dtype=float)
@@ -278,7 +399,14 @@ class Uncertainty:
         return out
 
     def physical(self, values: dict) -> np.ndarray:
-        """(K,) bool: every value of the sample inside its parameter's physical range."""
+        """Which samples are physical: every value inside its parameter's physical range.
+
+        Arguments:
+            values: name -> (K, ...) values in the plant's units.
+
+        Returns:
+            (K,) bool.
+        """
         ok = None
         for name, v in values.items():
             good = parameters.get(name).physical(v)
@@ -287,8 +415,15 @@ class Uncertainty:
         return ok
 
     def draw_box(self, plant) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """(lo, hi) per parameter in draw units: the distribution's support (a uniform's
-        box, SUPPORT_SIGMAS sigma of a normal), inside the physical range."""
+        """The box of the draws: each distribution's support (a uniform's interval,
+        `SUPPORT_SIGMAS` sigma of a normal), inside the physical range.
+
+        Arguments:
+            plant: the nominal `Plant`.
+
+        Returns:
+            name -> (lo, hi) in draw units.
+        """
         out = {}
         for name, d in self.dists.items():
             p = parameters.get(name)
@@ -308,10 +443,20 @@ class Uncertainty:
         return out
 
     def vertices(self, plant, max_vertices: int = 64, seed: int = 0) -> dict[str, np.ndarray]:
-        """Draws at the vertices of `draw_box`: every combination of each parameter at
-        the low or the high end of its support (a per_joint parameter's joints together),
-        2^d samples for d parameters; where that exceeds `max_vertices`, that many
-        distinct vertices chosen at random (`seed`). name -> (V, ...) like `draws`."""
+        """Draws at the vertices of `draw_box`.
+
+        Every combination of each parameter at the low or the high end of its support (a
+        per_joint parameter's joints together): 2^d samples for d parameters; where that
+        exceeds `max_vertices`, that many distinct vertices chosen at random.
+
+        Arguments:
+            plant: the nominal `Plant`.
+            max_vertices: the most vertices returned (>= 1).
+            seed: the choice's seed where there are more.
+
+        Returns:
+            name -> (V, ...) draws, like `draws`.
+        """
         box = self.draw_box(plant)
         d = len(box)
         if not isinstance(max_vertices, (int, np.integer)) or max_vertices < 1:
@@ -327,12 +472,23 @@ class Uncertainty:
                 for i, (name, (lo, hi)) in enumerate(box.items())}  # fmt: skip
 
     def support(self, plant) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """(lo, hi) per parameter in the plant's units (see `draw_box`)."""
+        """The box of the values, in the plant's units (see `draw_box`).
+
+        Arguments:
+            plant: the nominal `Plant`.
+
+        Returns:
+            name -> (lo, hi).
+        """
         box = self.draw_box(plant)
         lo = self.values({n: b[0] for n, b in box.items()}, plant)
         hi = self.values({n: b[1] for n, b in box.items()}, plant)
         return {n: (np.asarray(lo[n]), np.asarray(hi[n])) for n in box}
 
     def spread(self) -> dict[str, float]:
-        """Standard deviation per parameter in draw units."""
+        """The standard deviation of each parameter's draw.
+
+        Returns:
+            name -> std, in draw units.
+        """
         return {name: d.spread() for name, d in self.dists.items()}

@@ -35,31 +35,52 @@ OBJECTIVES = ("max", "rms")  # index 0 and 1 of errors_and_gradients' outputs
 
 
 # the per-step scheme's reverse-mode memory: each step's carry and its RK4 stages' jerks per
-# sample (`python -m benchmarks gradient`: 0.017 / 0.050 / 0.165 GB at 1 / 3 / 10 s, batch 64)
+# sample and control period (`python -m benchmarks gradient` measures it, `peak_memory_gb_xla`)
 BYTES_PER_SAMPLE_STEP = 260
 SEGMENTS_FROM_BYTES = 1e9  # reverse passes estimated above this run in sqrt(n) segments
 DEFAULT_GRADIENT_BATCH = 64  # the batch assumed where a caller does not give one; `tuning.tune`'s default
 
 
 def use_segments(n_steps: int, batch: int | None = None) -> bool:
-    """Whether a gradient over `batch` samples (default `DEFAULT_GRADIENT_BATCH`) of
-    `n_steps` control periods runs in sqrt(n) segments: where the per-step scheme would keep
-    more than `SEGMENTS_FROM_BYTES` (`BYTES_PER_SAMPLE_STEP` per sample and period; at batch
-    64 from ~60,000 periods on, at 1,024 from ~3,800)."""
+    """Whether a gradient runs in sqrt(n) segments: where the per-step scheme would keep more
+    than `SEGMENTS_FROM_BYTES` (`BYTES_PER_SAMPLE_STEP` per sample and period).
+
+    Arguments:
+        n_steps: control periods of the rollout.
+        batch: samples differentiated at once (default `DEFAULT_GRADIENT_BATCH`).
+
+    Returns:
+        True for segments.
+    """
     batch = DEFAULT_GRADIENT_BATCH if batch is None else batch
     return batch * n_steps * BYTES_PER_SAMPLE_STEP > SEGMENTS_FROM_BYTES
 
 
 def gradient_rollout(plant, controller, reference, uncertainty, t_final=3.0, dt=1e-3,
                      checkpoint: bool | None = None, batch: int | None = None) -> SampleRollout:  # fmt: skip
-    """A `SampleRollout` for gradients, nothing saved along the way. Reverse mode keeps
-    each step's carry and its RK4 stages' jerks (~260 B per sample and step: 50 MB for 64
-    samples over 3 s) and recomputes the step; with `checkpoint` it runs in sqrt(n)
-    rematerialised segments instead (`simulate(checkpoint=True)`), memory sublinear in the
-    horizon, at the cost of one more forward pass per segment (`python -m benchmarks
-    tuning_step`, batch 64 on 2 devices, 3 s: 0.168 s against 0.148 s per step). None:
-    segments where the per-step scheme would keep more than `SEGMENTS_FROM_BYTES` for
-    `batch` samples, the most differentiated at once (`use_segments`)."""
+    """A sample's closed loop for gradients, nothing saved along the way.
+
+    Reverse mode keeps each step's carry and its RK4 stages' jerks
+    (`BYTES_PER_SAMPLE_STEP` per sample and period) and recomputes the step; with
+    `checkpoint` it runs in sqrt(n) rematerialised segments instead
+    (`simulate(checkpoint=True)`), memory sublinear in the horizon, at the cost of one more
+    forward pass per segment.
+
+    Arguments:
+        plant: the nominal `Plant`.
+        controller: the designed controller.
+        reference: the reference motion.
+        uncertainty: the `Uncertainty` whose parameters vary.
+        t_final: horizon, s.
+        dt: control period, s.
+        checkpoint: segments (True), per step (False), or None: segments where the
+            per-step scheme would keep more than `SEGMENTS_FROM_BYTES` for `batch` samples
+            (`use_segments`).
+        batch: the most samples differentiated at once.
+
+    Returns:
+        A `jaxhydro.studies.batch.SampleRollout`.
+    """
     n_steps = int(round(t_final / dt))
     if checkpoint is None:
         checkpoint = use_segments(n_steps, batch)
@@ -69,9 +90,19 @@ def gradient_rollout(plant, controller, reference, uncertainty, t_final=3.0, dt=
 
 @eqx.filter_jit
 def errors_and_gradients(rollout: SampleRollout, uncertainty_values, draws: dict, weights):
-    """For each sample of `draws` (name -> (K, ...)): errors (K, 2) = worst-joint (max, RMS)
-    error (rad), ok (K,) finished, and grads name -> (K, ...) of weights . errors
-    (weights (2,) traced: one compiled program serves both objectives)."""
+    """Each sample's worst-joint errors and their gradients with respect to its draws.
+
+    Arguments:
+        rollout: a `SampleRollout` (`gradient_rollout`).
+        uncertainty_values: draws -> parameter values (traceable).
+        draws: name -> (K, ...) draws.
+        weights: (2,) the objective's weights on (max, RMS), traced: one compiled program
+            serves both objectives.
+
+    Returns:
+        errors (K, 2): the worst-joint (max, RMS) errors, rad; ok (K,): finished; and
+        grads name -> (K, ...) of weights . errors.
+    """
 
     def per_sample(d):
         r = rollout(uncertainty_values(d))
@@ -123,13 +154,28 @@ class _Hashable:
 
 def worst_case(rollout: SampleRollout, uncertainty, start_draws: dict, *, objective: str = "max", steps: int = 20,
                learning_rate: float = 0.05, progress: bool = False) -> dict:  # fmt: skip
-    """Projected gradient ascent of the worst-joint error from each start (K samples).
+    """Projected gradient ascent of the worst-joint error from each of K starts.
 
-    start_draws: name -> (K, ...) draws (e.g. the worst Monte Carlo samples).
-    Returns {"draws": best draws per start, "values": best parameter values,
-    "objective": (K,) best worst-joint error (rad), "history": (steps + 1, K),
-    "gradient_evaluations", "rollouts" (each a forward and a backward pass),
-    "wall_s"}. A start whose run fails keeps its best finished point.
+    The ascent (optax adam) runs inside the box of each distribution's support, in
+    coordinates scaled to [0, 1] on the box. A start whose run fails keeps its best
+    finished point.
+
+    Arguments:
+        rollout: a `SampleRollout` (`gradient_rollout`).
+        uncertainty: the `Uncertainty`.
+        start_draws: name -> (K, ...) draws (e.g. the worst Monte Carlo samples).
+        objective: "max" or "rms", the worst-joint error maximised.
+        steps: ascent steps (>= 1).
+        learning_rate: adam's step on the scaled coordinates.
+        progress: show a progress bar.
+
+    Returns:
+        A dict: "draws" (the best draws per start), "values" (their parameter values),
+        "objective" ((K,) best worst-joint error, rad), "history" ((steps + 1, K)),
+        "gradient_evaluations", "rollouts" (each a forward and a backward pass), "wall_s".
+
+    Raises:
+        ValueError: an unknown objective or a bad step count.
     """
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
@@ -174,16 +220,37 @@ def worst_case(rollout: SampleRollout, uncertainty, start_draws: dict, *, object
 
 
 def evaluate_in_batches(rollout, uncertainty, draws, objective, batch):
-    """`_evaluate` over `draws` (K samples) `batch` at a time (one compiled shape; the last
-    batch padded with its last sample). Returns (errs, ok, grads) for the K samples."""
+    """`errors_and_gradients` over K samples, `batch` at a time (one compiled shape; the last
+    batch padded with its last sample).
+
+    Arguments:
+        rollout: a `SampleRollout`.
+        uncertainty: the `Uncertainty`.
+        draws: name -> (K, ...) draws.
+        objective: "max" or "rms".
+        batch: samples per call (None: all at once).
+
+    Returns:
+        errors (K, 2), ok (K,) and grads for the K samples.
+    """
     k = len(next(iter(draws.values())))
     return batch_lib.in_chunks(lambda part: _evaluate(rollout, uncertainty, part, objective), draws, batch or k)
 
 
 def best_starts(rollout: SampleRollout, uncertainty, candidates: dict, k: int, objective: str = "max"):
-    """The k worst of `candidates` (name -> (C, ...) draws, e.g. the worst samples and the box's
-    vertices) by the gradient program's worst-joint error, scored k at a time (the ascent's
-    compiled shape); a failed candidate ranks last. Returns (indices (k,), their draws)."""
+    """The k worst candidates by the gradient program's worst-joint error, scored k at a time
+    (the ascent's compiled shape); a failed candidate ranks last.
+
+    Arguments:
+        rollout: a `SampleRollout`.
+        uncertainty: the `Uncertainty`.
+        candidates: name -> (C, ...) draws (e.g. the worst samples and the box's vertices).
+        k: how many.
+        objective: "max" or "rms".
+
+    Returns:
+        The chosen indices (k,) and their draws.
+    """
     errs, ok, _ = evaluate_in_batches(rollout, uncertainty, candidates, objective, k)
     score = np.where(ok, errs[:, OBJECTIVES.index(objective)], -np.inf)
     chosen = np.argsort(-score)[:k]
@@ -191,12 +258,22 @@ def best_starts(rollout: SampleRollout, uncertainty, candidates: dict, k: int, o
 
 
 def sensitivity(rollout: SampleRollout, uncertainty, draws: dict, batch: int | None = None) -> list[dict]:
-    """Ranked sensitivities of the mean worst-joint RMS error (rad) over the samples `draws`
-    (name -> (K, ...)) to a common shift of each parameter's draw, times its standard
-    deviation. Evaluated `batch` samples at a time (the compiled shape), by default all
-    at once. Rows: {"parameter", "joint" (1-based, or None for a shared draw),
-    "gradient" (rad per draw unit), "spread", "effect_rad" = gradient x spread},
-    largest |effect| first. Failed samples are left out of the mean."""
+    """Ranked sensitivities of the mean worst-joint RMS error to each parameter.
+
+    The gradient of the mean over the samples with respect to a common shift of a
+    parameter's draw, times its standard deviation: the change in mean RMS error for a
+    one-sigma shift. Failed samples are left out of the mean.
+
+    Arguments:
+        rollout: a `SampleRollout`.
+        uncertainty: the `Uncertainty`.
+        draws: name -> (K, ...) the samples' draws.
+        batch: samples per call (the compiled shape; None: all at once).
+
+    Returns:
+        Rows {"parameter", "joint" (from 1, or None for a shared draw), "gradient" (rad
+        per draw unit), "spread", "effect_rad" = gradient x spread}, largest |effect| first.
+    """
     _, ok, grads = evaluate_in_batches(rollout, uncertainty, draws, "rms", batch)
     count = max(int(ok.sum()), 1)
     mask = lambda v: np.where(ok.reshape((-1,) + (1,) * (v.ndim - 1)), v, 0.0)
@@ -212,9 +289,19 @@ def sensitivity(rollout: SampleRollout, uncertainty, draws: dict, batch: int | N
 
 
 def mean_rms(rollout: SampleRollout, uncertainty, draws: dict, shift: dict, batch: int | None = None) -> float:
-    """The mean worst-joint RMS error over `draws` shifted by `shift`: what `sensitivity`
-    differentiates, for checks by finite differences (the errors of the same compiled
-    program; its gradient output is not used)."""
+    """The mean worst-joint RMS error over shifted draws: what `sensitivity` differentiates,
+    for checks by finite differences (the same compiled program's errors).
+
+    Arguments:
+        rollout: a `SampleRollout`.
+        uncertainty: the `Uncertainty`.
+        draws: name -> (K, ...) draws.
+        shift: name -> the shift added to every sample's draw.
+        batch: samples per call.
+
+    Returns:
+        The mean, rad.
+    """
     shifted = {n: np.asarray(v) + np.asarray(shift.get(n, 0.0)) for n, v in draws.items()}
     errs, ok, _ = evaluate_in_batches(rollout, uncertainty, shifted, "rms", batch)
     return float(errs[ok, 1].mean())
