@@ -1,6 +1,10 @@
-"""Gain tuning: the parameterisation, the guards, checkpoints and resume, the margin."""
+"""Gain tuning: the parameterisation, the guards, checkpoints and resume, the start check, the
+optimisers, the margin."""
 
 import dataclasses
+import json
+import re
+import warnings
 
 import equinox as eqx
 import jax
@@ -18,6 +22,7 @@ REF = jh.CycloidalReference(**PAPER_MOTION)
 # the gradient test below, so that this file compiles one objective's programs, not two
 KW = dict(batch=2, t_final=0.2, tune_c3=True, schedule=2, eval_every=2, check_every=1, progress=False,
           log=lambda *_: None)  # fmt: skip
+NO_CHECK = {k: v for k, v in KW.items() if k != "check_every"}  # with an optimiser object, which holds check_every
 
 
 def _same(a, b):
@@ -51,24 +56,145 @@ def test_margin_predicts_the_chattering_boundary(plant0, plant10):
     np.testing.assert_allclose(float(on_arrays), m[1e5], rtol=1e-10)
 
 
-def test_tune_never_returns_worse_than_its_start_and_resumes(plant0, tmp_path):
+def test_tune_never_returns_worse_than_its_start_and_resumes(plant0, tmp_path, monkeypatch):
+    """A run killed during its third step resumes from its last checkpoint as if never
+    stopped (`method="adam"` and `optimizer=Adam()` are the same run); a resume with other
+    settings is refused, naming each with both values, before anything compiles."""
     unc = Uncertainty.paper_default()
-    full = tuning.tune(plant0, "pismc", REF, unc, steps=4, out=tmp_path / "a", **KW)
+    full = tuning.tune(plant0, "pismc", REF, unc, steps=4, out=tmp_path / "a", method="adam", **KW)
     assert full.best_eval <= full.start_eval and len(full.history) == 4
     assert all(np.isfinite(h["cost"]) for h in full.history)
     assert all("directional_check" in h for h in full.history if h["accepted"])
-    part = tuning.tune(plant0, "pismc", REF, unc, steps=2, out=tmp_path / "b", checkpoint_every=1, **KW)
-    assert len(part.history) == 2
-    resumed = tuning.tune(plant0, "pismc", REF, unc, steps=4, out=tmp_path / "b", resume=True, **KW)
+    assert full.start_failures == dict(n_failed=0, n_samples=2, reasons={})
+    gradient, calls = tuning.loop._Problem.gradient, []
+
+    def killed_at_step_2(self, *args):
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        calls.append(1)
+        return gradient(self, *args)
+
+    with monkeypatch.context() as m:
+        m.setattr(tuning.loop._Problem, "gradient", killed_at_step_2)
+        with pytest.raises(KeyboardInterrupt):
+            tuning.tune(plant0, "pismc", REF, unc, steps=4, out=tmp_path / "b", checkpoint_every=1,
+                        optimizer=tuning.Adam(check_every=1), **NO_CHECK)  # fmt: skip
+    assert json.loads((tmp_path / "b" / "checkpoint.json").read_text())["progress"]["steps_done"] == 2
+    resumed = tuning.tune(plant0, "pismc", REF, unc, steps=4, out=tmp_path / "b", resume=True, checkpoint_every=1,
+                          **KW)  # fmt: skip
     assert [h["cost"] for h in resumed.history] == [h["cost"] for h in full.history]  # as if never stopped
-    assert resumed.gains.to_json() == full.gains.to_json()
+    assert resumed.gains.to_json() == full.gains.to_json() and resumed.best_eval == full.best_eval
+    assert [p.name for p in (tmp_path / "b").glob("checkpoint_*.eqx")] == ["checkpoint_000004.eqx"]
+    with pytest.raises(ValueError, match=r"^--resume: .* was made with batch=2, not 3; .*drop --resume\)$"):
+        tuning.tune(plant0, "pismc", REF, unc, steps=4, out=tmp_path / "b", resume=True, **{**KW, "batch": 3})
+    with pytest.raises(ValueError, match=r'controller="pismc", not "ijc"') as exc:
+        tuning.tune(plant0, "ijc", REF, unc, steps=4, out=tmp_path / "b", resume=True, **KW)
+    assert "\n" not in str(exc.value)
+    with pytest.raises(ValueError, match=r"optimiser.learning_rate=0.02, not 0.05"):
+        tuning.tune(plant0, "pismc", REF, unc, steps=4, out=tmp_path / "b", resume=True, learning_rate=0.05, **KW)
+
+
+def test_a_checkpoint_reads_back_the_state_it_wrote(plant0, tmp_path):
+    """`checkpoint.save` / `load`: the gains and each optimiser's state through
+    `eqx.tree_serialise_leaves` bit for bit, the progress through JSON; the settings
+    compared name by name."""
+    from jaxhydro.studies.tuning import checkpoint
+
+    g0 = tuning.initial_gains("pismc", plant0, REF, tune_c3=True, schedule=2, t_final=0.2)
+    grad = jax.tree_util.tree_map(lambda a: jnp.sin(jnp.arange(a.size, dtype=float)).reshape(a.shape), g0)
+    adam = tuning.Adam(0.05)
+    moved = adam.update(None, g0, adam.init(g0), 1.0, grad, None, k=1, history=[])  # k=1: no directional check
+    lbfgs = tuning.LBFGS()
+    inner = tuning.optimisers._lbfgs(lbfgs.memory_size)[1](grad, lbfgs.init(g0).inner, g0)[1]
+    for opt, state in ((adam, moved.state), (lbfgs, tuning.LBFGSState(inner, jnp.asarray(2)))):
+        tree = dict(gains=moved.gains, state=state, best=g0)
+        progress = dict(steps_done=3, history=[{"step": 0, "cost": 1.5}], warnings=["w"], best_eval=float("inf"))
+        settings = dict(controller="pismc", optimiser=opt.settings(), cost=tuning.Cost().to_json())
+        checkpoint.save(tmp_path / opt.name, settings, tree, progress)
+        checkpoint.save(tmp_path / opt.name, settings, tree, {**progress, "steps_done": 4})
+        like = dict(gains=g0, state=opt.init(g0), best=g0)
+        back, prog = checkpoint.load(tmp_path / opt.name, settings, like)
+        assert jax.tree_util.tree_structure(back) == jax.tree_util.tree_structure(tree)
+        for a, b in zip(jax.tree_util.tree_leaves(back), jax.tree_util.tree_leaves(tree)):
+            assert np.asarray(a).dtype == np.asarray(b).dtype and np.array_equal(a, b)
+        assert prog == {**progress, "steps_done": 4}
+        assert [p.name for p in (tmp_path / opt.name).glob("checkpoint_*.eqx")] == ["checkpoint_000004.eqx"]
+    other = dict(settings, cost=tuning.Cost(pressure_cap=0.7).to_json())
+    assert checkpoint.differences(settings, other) == ["cost.pressure_cap=0.8, not 0.7"]
+    assert checkpoint.load(tmp_path / "nothing", settings, like) is None
+
+
+def test_a_start_that_fails_a_large_share_of_its_batch_stops_and_says_why(plant0):
+    """Start gains that fail more than `max_start_failures` of the training batch raise a
+    one-line error naming how many fail, why, and the first plants' parameters; fewer go
+    on with a warning that says so (here the CVaR's worst plant is a failed one)."""
+    dists = Uncertainty.paper_default().dists
+    hopeless = Uncertainty({**dists, "Ps": Uniform(0.001, 0.002, relative=True)})
+    with pytest.raises(ValueError, match=r"^the start gains fail 2 of 2 training plants \(2 pressure beyond "
+                       r"supply\), more than max_start_failures = 25 %") as exc:  # fmt: skip
+        tuning.tune(plant0, "pismc", REF, hopeless, steps=2, **KW)
+    msg = str(exc.value)
+    assert "\n" not in msg and re.search(r"Ps=0\.00[12]\d* x nominal, .*payload=[0-9.]+ kg \(pressure beyond supply "
+                                         r"at 0\.00 s\)", msg)  # fmt: skip
+    # the fixed training batch's supply pressures: 0.06 and 1.02 x nominal (the step's: ~1)
+    some = Uncertainty({**dists, "Ps": Uniform(0.01, 1.6, relative=True)})
+    res = tuning.tune(plant0, "pismc", REF, some, steps=1, max_start_failures=0.5, **KW)
+    assert res.start_failures == dict(n_failed=1, n_samples=2, reasons={"pressure beyond supply": 1})
+    assert res.warnings[0].startswith("the start gains fail 1 of 2 training plants (1 pressure beyond supply); "
+                                      "tuning goes on but the CVaR's worst 1 are all failed plants")  # fmt: skip
+
+
+def test_an_optimiser_is_one_class_and_method_names_resolve_to_it(plant0):
+    """`OPTIMISERS` maps the `--method` names to classes; `method="adam"` with settings is
+    `Adam(...)`; an optax transformation runs as `Optax`; a new optimiser is one class with
+    init / update / reject, which `tune` steps."""
+    import optax
+
+    assert tuning.OPTIMISERS == {"adam": tuning.Adam, "lbfgs": tuning.LBFGS}
+    assert tuning.resolve_optimiser("adam", learning_rate=0.1, clip=2.0) == tuning.Adam(0.1, clip=2.0)
+    assert tuning.resolve_optimiser(None) == tuning.Adam()
+    assert tuning.resolve_optimiser("lbfgs", max_step=0.2, learning_rate=0.5) == tuning.LBFGS(max_step=0.2)
+    assert isinstance(tuning.resolve_optimiser(optimizer=optax.sgd(0.1)), tuning.Optax)
+    with pytest.raises(TypeError, match="unknown optimiser settings"):
+        tuning.resolve_optimiser("adam", learnig_rate=0.1)
+    with pytest.raises(ValueError, match="disagree"):
+        tuning.resolve_optimiser("lbfgs", tuning.Adam())
+    with pytest.raises(ValueError, match="max_step must be > 0"):
+        tuning.LBFGS(max_step=0.0)
+    # adam's guards: a gradient after a flat stretch (zero norms: every costly plant failed) is
+    # no explosion, and judging it divides by nothing; a cost jump is rejected
+    flat = [dict(accepted=True, cost=1e4, grad_norm=0.0)] * 3
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert tuning.Adam()._guard(1e4, 2.0, flat) is None
+    assert tuning.Adam()._guard(6e4, 2.0, flat).startswith("cost jumped 6.0x")
+
+    @dataclasses.dataclass(frozen=True)
+    class SignDescent(tuning.Optimiser):
+        name = "sign"
+        step_size: float = 0.01
+
+        def init(self, gains):
+            return jnp.asarray(0)
+
+        def update(self, objective, gains, state, value, grad, draws, *, k, history):
+            return tuning.Step(jax.tree_util.tree_map(lambda g, d: g - self.step_size * jnp.sign(d), gains, grad),
+                               state + 1)  # fmt: skip
+
+        def reject(self, gains, state, reason, *, k):
+            return tuning.Step(gains, state, reason=reason)
+
+    res = tuning.tune(plant0, "pismc", REF, Uncertainty.paper_default(), optimizer=SignDescent(), steps=2, **NO_CHECK)
+    assert [h["accepted"] for h in res.history] == [True, True]
+    p0, p1 = (np.asarray(h["gains"]["poles"]) for h in res.history)
+    np.testing.assert_allclose(np.abs(np.log(p1 / p0)), 0.01, rtol=1e-9)  # every raw gain moved by 0.01
 
 
 def test_non_finite_steps_are_rejected_and_the_start_kept(plant0):
     # every sample fails (supply pressure far below the load) and a failed sample costs NaN
     unc = Uncertainty({**Uncertainty.paper_default().dists, "Ps": Uniform(0.001, 0.002, relative=True)})
     res = tuning.tune(plant0, "pismc", REF, unc, steps=5, max_rejections=3, cost=tuning.Cost(failure_cost=np.nan),
-                      **KW)  # fmt: skip
+                      max_start_failures=1.0, **KW)  # fmt: skip
     assert [h["accepted"] for h in res.history] == [False] * 3
     assert all(h["reason"] == "non-finite cost or gradient" for h in res.history)
     assert "stopped after 3 rejected steps" in res.warnings[-1]
@@ -212,7 +338,7 @@ def test_smoothed_cvar_bounds_the_exact_one_and_has_a_weighted_mean_gradient():
         v, g = jax.value_and_grad(tuning.Cost(smoothing=s).reduce_batch)(c)
         assert exact <= float(v) <= exact * (1 + s * np.log(2) * 96 / 10)
         assert np.all(g >= 0) and float(jnp.sum(g)) == pytest.approx(1.0, rel=1e-9)
-        f = lambda x: tuning._smooth_cvar(x, 10, s * exact + 1e-12)
+        f = lambda x: tuning.cost._smooth_cvar(x, 10, s * exact + 1e-12)
         assert float(f(c)) == pytest.approx(float(v), rel=1e-12)
         for i in (int(jnp.argmax(c)), int(jnp.argsort(c)[-10]), int(jnp.argmin(c))):
             e = jnp.zeros_like(c).at[i].set(1e-6)
@@ -224,7 +350,7 @@ def test_a_chattering_sample_is_steered_by_its_margin_term_alone():
     """Cost(chattering_gradient="margin"): a chattering sample keeps its cost's value, and
     its gradient is the margin term's (the rollout's exact gradient is chaotic there)."""
     rollout_part, margin_term = lambda x: x**3 + jnp.sin(x), lambda x: 2.0 * x**2
-    f = lambda x, chat: tuning._chattering_gradient(rollout_part(x) + margin_term(x), margin_term(x), chat)
+    f = lambda x, chat: tuning.cost._chattering_gradient(rollout_part(x) + margin_term(x), margin_term(x), chat)
     x = 0.7
     assert float(f(x, True)) == float(f(x, False)) == pytest.approx(x**3 + np.sin(x) + 2 * x**2, rel=1e-15)
     assert float(jax.grad(f)(x, True)) == pytest.approx(4.0 * x, rel=1e-15)
@@ -236,7 +362,6 @@ def test_a_chattering_sample_is_steered_by_its_margin_term_alone():
 def test_cost_settings_round_trip_through_json():
     """The report records the cost it tuned (`Cost.to_json`): every weight, cap and setting,
     read back into the same cost (an infinite cap included)."""
-    import json
 
     c = tuning.Cost(pressure_cap=0.7, pole_cap=float("inf"), reduce="mean", smoothing=0.05)
     d = json.loads(json.dumps(c.to_json()))
