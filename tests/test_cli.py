@@ -191,6 +191,7 @@ def test_gains_file_for_a_controller_not_run(tmp_path, capsys):
         (["--roughness", "-1"], "argument --roughness: must be a finite number >= 0, got -1"),
         (["--tail", "4", "--reduce", "mean"], "--tail needs --reduce cvar"),
         (["--gains", "SCHED", "--schedule", "3"], "already scheduled"),
+        (["--max-start-failures", "1.5"], "argument --max-start-failures: must be a finite number in [0, 1], got 1.5"),
     ],
 )
 def test_tune_bad_input_is_named_before_anything_compiles(args, match, capsys, tmp_path):
@@ -214,6 +215,8 @@ def test_tune_cost_flags_default_to_the_cost_defaults():
                  "chattering_gradient"):  # fmt: skip
         assert flags[name].default == cost[name], name
     assert f"{cost['bandwidth']:g} x relu(|p| / cap - 1)^2" in flags["pole_cap"].help
+    assert flags["method"].choices == list(tuning.OPTIMISERS)  # every optimiser, by its name
+    assert flags["max_start_failures"].default == tuning.DEFAULT_MAX_START_FAILURES
 
 
 def test_xla_cpu_flags_reach_jit_as_typed_compiler_options():

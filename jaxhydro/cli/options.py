@@ -71,6 +71,7 @@ positive_or_inf = number(float, lo=0, lo_open=True, allow_inf=True, name="positi
 nonnegative = number(float, lo=0, name="nonnegative")
 fraction = number(float, lo=0, hi=1, lo_open=True, name="fraction")  # (0, 1]
 fraction_below_one = number(float, lo=0, hi=1, hi_open=True, name="fraction_below_one")  # [0, 1)
+share = number(float, lo=0, hi=1, name="share")  # [0, 1]
 seconds = number(float, lo=0, lo_open=True, unit="s", name="seconds")
 
 

@@ -74,6 +74,10 @@ def add_parser(sub) -> None:
                    "reverse pass, the costly part, then runs over M plants instead of the batch; 0: the whole "
                    "batch (default: %(default)s)")  # fmt: skip
     t.add_argument("--fixed-batch", action="store_true", help="one fixed batch instead of fresh plants each step")
+    t.add_argument("--max-start-failures", type=options.share, default=0.25, metavar="SHARE",
+                   help="stop before the first step, naming the failing plants and why, if the start gains fail "
+                   "more than this share of the training batch, in [0, 1] (a failed plant has a flat cost and "
+                   "no gradient) (default: %(default)s)")  # fmt: skip
     t.add_argument("--vertices", type=nonnegative_int, default=0,
                    help="add up to this many vertices of the uncertainty box to every batch, so the rare corners "
                    "where a plant fails are always seen (default: %(default)s)")  # fmt: skip
@@ -138,6 +142,7 @@ def run(args) -> int:
                             resume=args.resume, progress=not args.quiet, cost=cost,
                             fresh_samples=not args.fixed_batch, tune_c3=args.tune_c3, method=args.method,
                             vertices=args.vertices, max_step=args.max_step, schedule=args.schedule, tail=args.tail,
+                            max_start_failures=args.max_start_failures,
                             baseline_methods=[m for m in args.baselines.split(",") if m])  # fmt: skip
     except (ValueError, TypeError) as exc:
         print(f"jaxhydro tune: {exc}", file=sys.stderr)

@@ -8,6 +8,7 @@ import pathlib
 import jax
 import numpy as np
 
+from ..._checks import check_output_folder
 from ..worstcase import DEFAULT_GRADIENT_BATCH
 from .cost import Cost
 from .derivative_free import compare
@@ -52,6 +53,7 @@ def run(plant, controller, reference, uncertainty, out, *, steps=200, batch=DEFA
         costs, spent rollouts, warnings, the start's failures on the training batch, the
         held-out and unseen assessments and the verdict.
     """
+    check_output_folder(out)
     options = {k: kw.pop(k) for k in option_names() if k in kw}
     optimiser = resolve_optimiser(method, optimizer, learning_rate=learning_rate, **options)
     # a bad gains file or schedule is refused before anything is written
