@@ -56,8 +56,21 @@ def _span(values, digits: int = 1, unit: str = " s") -> str:
     )
 
 
-def rows() -> list[tuple[str, str, str, str]]:
-    """(what, result, machine, command) for each headline figure the results hold."""
+def _plain() -> list:
+    pl = _load("plain")
+    tp, gr = pl.get("throughput", {}), pl.get("gradient")
+    if "1024" not in tp or "1" not in tp or not gr:
+        return []
+    return [(
+        f"a plain script with the defaults (`import jaxhydro` first, no XLA_FLAGS; {pl['devices']} devices): "
+        "batch 1,024 sharded, batch 1, trace + compile at 1,024, gradient (batch 64, 3 s) against forward",
+        f"{_n(tp['1024']['trajectories_per_s'])} / {_n(tp['1']['trajectories_per_s'])} trajectories/s, "
+        f"{tp['1024']['compile_s']:.1f} s, {gr['ratio']:.2f}x",
+        machine(pl), "`python -m benchmarks.plain`",
+    )]  # fmt: skip
+
+
+def _throughput() -> list:
     out = []
     tp = _load("throughput")
     cases = tp.get("cases", {})
@@ -90,6 +103,11 @@ def rows() -> list[tuple[str, str, str, str]]:
                 parts.append(f"{_span(cs)} ({dtype})")
         out.append(("trace + compile of one forward configuration", ", ".join(parts), machine(tp),
                     "`python -m benchmarks throughput`"))  # fmt: skip
+    return out
+
+
+def _roofline() -> list:
+    out = []
     rf = _load("roofline")
     if rf:
         out.append((
@@ -98,6 +116,11 @@ def rows() -> list[tuple[str, str, str, str]]:
             f"({100 * rf['fraction_of_matmul']:.0f} % of the float64 matrix product's rate)",
             machine(rf), "`python -m benchmarks roofline`",
         ))  # fmt: skip
+    return out
+
+
+def _gradient() -> list:
+    out = []
     gr = _load("gradient").get("cases", {})
     for horizon in ("3s",):
         plain, seg = gr.get(f"{horizon}/plain"), gr.get(f"{horizon}/checkpoint")
@@ -125,6 +148,11 @@ def rows() -> list[tuple[str, str, str, str]]:
             out.append((f"one control period as differentiated (PISMC + RK4 step, batch {_n(bd['batch'])}): "
                         "its VJP against its forward pass", f"{bd['vjp_over_forward'][key]:.2f}x", machine(bd),
                         "`python -m benchmarks breakdown`"))  # fmt: skip
+    return out
+
+
+def _tuning_step() -> list:
+    out = []
     ts = _load("tuning_step")
     for c in ts.get("cases", {}).values():
         schemes = [(s, label) for s, label in (("per_step", "per step"), ("segments", "in segments"), ("tail", "with the tail gradient"))
@@ -135,6 +163,11 @@ def rows() -> list[tuple[str, str, str, str]]:
             ", ".join(f"{c[s + '_ratio']:.2f}x {label}" for s, label in schemes),
             machine(ts), "`python -m benchmarks tuning_step`",
         ))  # fmt: skip
+    return out
+
+
+def _montecarlo() -> list:
+    out = []
     mc = _load("montecarlo")
     mcc = sorted(mc.get("cases", {}).values(), key=lambda c: c["n_samples"])
     if mcc:
@@ -154,6 +187,11 @@ def rows() -> list[tuple[str, str, str, str]]:
             f"{1e3 * mx['max']:.3f} mrad; {last['n_chattering']} chattering, {failed} failed",
             machine(mc), "`python -m benchmarks montecarlo`",
         ))  # fmt: skip
+    return out
+
+
+def _baselines() -> list:
+    out = []
     bl = _load("baselines")
     blc = bl.get("cases", {})
     if "numpy/256" in blc and "solve_ivp" in blc:
@@ -166,6 +204,14 @@ def rows() -> list[tuple[str, str, str, str]]:
             machine(bl), "`python -m benchmarks baselines`",
         ))  # fmt: skip
     return out
+
+
+SECTIONS = (_plain, _throughput, _roofline, _gradient, _tuning_step, _montecarlo, _baselines)
+
+
+def rows() -> list[tuple[str, str, str, str]]:
+    """(what, result, machine, command) for each headline figure the results hold."""
+    return [row for section in SECTIONS for row in section()]
 
 
 def table() -> str:
