@@ -19,9 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._checks import is_concrete
-from .kernels.arm import ArmSpec, UnsupportedArm
-from .kernels.plant import PlantKernel, overridden_dynamics
-from .plant import Plant
+from .kernels.plant import PlantKernel, kernel_spec
 
 N_TIMES = 201  # samples of the motion the check evaluates (the peak within ~0.5 % of the horizon)
 
@@ -57,16 +55,6 @@ class Capacity:
         return "; ".join(parts)
 
 
-def _kernel_spec(plant):
-    """The fast kernel's geometry where it computes this plant's P_L (it compiles faster)."""
-    if isinstance(plant, Plant) and not overridden_dynamics(plant):
-        try:
-            return ArmSpec.from_arm(plant.arm, plant.gravity)
-        except UnsupportedArm:
-            pass
-    return None
-
-
 @eqx.filter_jit
 def _peaks(plant, reference, ts, spec):
     n_g = plant.n_g
@@ -94,7 +82,7 @@ def capacity(plant, reference, t_final: float) -> Capacity:
     """
     with jax.ensure_compile_time_eval():  # concrete values, also where the caller is being traced
         ts = jnp.linspace(0.0, float(t_final), N_TIMES)
-        needed, when = (np.asarray(a) for a in _peaks(plant, reference, ts, _kernel_spec(plant)))
+        needed, when = (np.asarray(a) for a in _peaks(plant, reference, ts, kernel_spec(plant)))
     supply = np.broadcast_to(np.asarray(plant.supply_pressure, float), needed.shape)
     per_torque = np.asarray(plant.actuators.Dm, float) / np.asarray(plant.n_g, float)
     return Capacity(needed, supply, when, needed * per_torque, supply * per_torque)

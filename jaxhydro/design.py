@@ -22,8 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .kernels.arm import ArmSpec, UnsupportedArm
-from .kernels.plant import PlantKernel, overridden_dynamics
+from .kernels.plant import PlantKernel, kernel_spec
 from .pismc import PISMC
 from .plant import Plant
 from .rollout import SimResult, simulate
@@ -62,17 +61,6 @@ class UncertaintyBounds(eqx.Module):
     def mu(self):
         """mu over every payload (the smallest)."""
         return jnp.min(self.mu_per_payload)
-
-
-def _fast_spec(plant):
-    """The fast kernel's ArmSpec for plant, or None where the kernel does not apply (not a
-    `Plant`, dynamics overridden by a subclass, an arm the kernel cannot fold)."""
-    if isinstance(plant, Plant) and not overridden_dynamics(plant):
-        try:
-            return ArmSpec.from_arm(plant.arm, plant.gravity)
-        except UnsupportedArm:
-            pass
-    return None
 
 
 def _drift_and_input_matrix(plant, spec, x, u):
@@ -163,7 +151,7 @@ def uncertainty_bounds(
     # every sign set as (T, 2^N, N) (a closed-loop pattern repeated: the extremes are the
     # same), so one compiled _bounds_at serves both kinds of study
     sign_sets = [np.broadcast_to(s, (len(ts), 2**n, n)) for s in sign_sets]
-    spec = _fast_spec(plant)
+    spec = kernel_spec(plant)
     a, b, m = zip(*(_bounds_at(plant.with_payload(xi), controller, xs, s, spec) for xi, s in zip(payloads, sign_sets)))
     a, b, m = jnp.stack(a), jnp.stack(b), jnp.stack(m)
     return UncertaintyBounds(
@@ -227,7 +215,7 @@ def hitting_report(plant, controller: PISMC, reference, result: SimResult) -> Hi
     # serves the boundary-layer and the unit-vector controllers alike
     controller = eqx.tree_at(lambda c: c.switching, controller, None)
     # X' from the fast kernel where it applies (it compiles much faster)
-    return _hitting(plant, controller, reference, result, width, _fast_spec(plant))
+    return _hitting(plant, controller, reference, result, width, kernel_spec(plant))
 
 
 @eqx.filter_jit
@@ -275,7 +263,7 @@ def sampled_loop_margin(plant: Plant, controller: PISMC, reference, ts, dt: floa
     Returns:
         () the largest m over `ts` (traceable, differentiable).
     """
-    return _margin(plant, controller, reference, ts, dt, spec if spec is not None else _fast_spec(plant))
+    return _margin(plant, controller, reference, ts, dt, spec if spec is not None else kernel_spec(plant))
 
 
 def top_eigenvalue(a: Float[Array, "n n"], squarings: int = 10) -> Float[Array, ""]:

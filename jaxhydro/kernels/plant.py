@@ -53,6 +53,27 @@ def overridden_dynamics(plant) -> list[str]:
     return found
 
 
+def kernel_spec(plant) -> karm.ArmSpec | None:
+    """The kernel's `ArmSpec` for `plant`, or None where the kernel does not compute its
+    dynamics (not a `jaxhydro.Plant`, dynamics overridden by a subclass, an arm the kernel
+    cannot fold).
+
+    Arguments:
+        plant: any plant.
+
+    Returns:
+        The spec, or None (the caller then takes the array implementation).
+    """
+    from ..plant import Plant
+
+    if isinstance(plant, Plant) and not overridden_dynamics(plant):
+        try:
+            return karm.ArmSpec.from_arm(plant.arm, plant.gravity)
+        except karm.UnsupportedArm:
+            pass
+    return None
+
+
 def _is_method(cls, name) -> bool:
     attr = inspect.getattr_static(cls, name)
     return callable(attr) or isinstance(attr, property | staticmethod | classmethod)
