@@ -236,3 +236,17 @@ def test_xla_cpu_flags_reach_jit_as_typed_compiler_options():
     f = jax.jit(lambda x: jnp.sin(x) * 2.0, compiler_options=options)
     x = jnp.linspace(0.0, 1.0, 37)
     np.testing.assert_allclose(np.asarray(f(x)), np.asarray(jnp.sin(x)) * 2.0, rtol=1e-15)
+
+
+@pytest.mark.parametrize("verb", ["montecarlo", "tune"])
+def test_an_interrupted_run_says_how_to_resume_in_one_line(verb, capsys, monkeypatch, tmp_path):
+    """Ctrl-C during a study: one line naming --resume and the folder, exit status 130."""
+    from jaxhydro.cli import montecarlo, tune
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr({"montecarlo": montecarlo, "tune": tune}[verb], "run", interrupted)
+    status = cli.main([verb, "--out", str(tmp_path / "o"), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert status == 130 and err == f"jaxhydro {verb}: interrupted; rerun with --resume to continue from {tmp_path / 'o'}"

@@ -199,9 +199,9 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path, plant0, pismc,
     unc, kw = Uncertainty.paper_default(), dict(chunk=CHUNK, t_final=T_CLI, progress=False, out=out)
     with pytest.raises(ValueError, match="already holds a study"):
         monte_carlo(plant0, pismc, REF, unc, N, **kw)
-    with pytest.raises(ValueError, match=r"other settings \(seed differ\)"):
+    with pytest.raises(ValueError, match=r"it was made with seed=0, not 1; nothing there was changed"):
         monte_carlo(plant0, pismc, REF, unc, N, seed=1, resume=True, **kw)
-    with pytest.raises(ValueError, match=r"other settings \(n_samples, uncertainty differ\)"):
+    with pytest.raises(ValueError, match=rf"made with n_samples={N}, not {N + 1}; uncertainty=.*, not .*; nothing"):
         monte_carlo(plant0, pismc, REF, Uncertainty(payload=Uniform(0, 5)), N + 1, resume=True, **kw)
     assert {p.name: p.stat().st_mtime_ns for p in _chunks(out)} == before
     resumed = monte_carlo(plant0, pismc, REF, unc, N, resume=True, **kw)

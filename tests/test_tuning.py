@@ -92,6 +92,8 @@ def test_tune_never_returns_worse_than_its_start_and_resumes(plant0, tmp_path, m
     assert "\n" not in str(exc.value)
     with pytest.raises(ValueError, match=r"optimiser.learning_rate=0.02, not 0.05"):
         tuning.tune(plant0, "pismc", REF, unc, steps=4, out=tmp_path / "b", resume=True, learning_rate=0.05, **KW)
+    with pytest.raises(ValueError, match=r"already holds a tuning run \(checkpoint.json\); pass resume=True"):
+        tuning.tune(plant0, "pismc", REF, unc, steps=4, out=tmp_path / "b", **KW)  # never overwritten unasked
 
 
 def test_a_checkpoint_reads_back_the_state_it_wrote(plant0, tmp_path):
@@ -368,3 +370,27 @@ def test_cost_settings_round_trip_through_json():
     assert tuning.Cost(**d).to_json() == d
     assert d["pole_cap"] == float("inf") and d["pressure_cap"] == 0.7 and d["reduce"] == "mean"
     assert set(d) == {f.name for f in dataclasses.fields(tuning.Cost)}
+
+
+def test_the_step_size_grows_back_after_rejections():
+    """A rejected step halves Adam's step size (back to the last accepted gains); accepted
+    steps regrow it by `recovery`, up to 1, so hard batches cannot stall a run for good."""
+    from jaxhydro.studies import tuning
+
+    opt = tuning.Adam(learning_rate=0.1, recovery=2.0)
+    gains = {"a": jnp.ones(3)}
+    state = opt.init(gains)
+    for k in (1, 2):
+        step = opt.reject(gains, state, "test", k=k)
+        state = step.state
+    assert float(state.scale) == 0.25 and int(state.rejections) == 2
+    history = [dict(accepted=True, cost=1.0, grad_norm=1.0)] * 3
+    scales = []
+    for k in (3, 4, 5):
+        step = opt.update(None, gains, state, 1.0, {"a": jnp.ones(3)}, None, k=k, history=history)
+        assert step.reason is None
+        gains, state = step.gains, step.state
+        scales.append(float(state.scale))
+    assert scales == [0.5, 1.0, 1.0]
+    with pytest.raises(ValueError, match="recovery must be >= 1"):
+        tuning.Adam(recovery=0.5)

@@ -69,4 +69,9 @@ def main(argv=None) -> int:
     if problem:
         print(f"jaxhydro {args.command}: {problem}", file=sys.stderr)
         return 2
-    return args.func(args)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:  # one line, not a traceback: what finished is on disk
+        again = f"; rerun with --resume to continue from {args.out}" if hasattr(args, "resume") else ""
+        print(f"jaxhydro {args.command}: interrupted{again}", file=sys.stderr)
+        return 130

@@ -197,6 +197,11 @@ def _config(plant, controllers, reference, uncertainty, n_samples, seed, chunk, 
     )  # fmt: skip
 
 
+def _short(value, width: int = 60) -> str:
+    text = json.dumps(value, default=str)
+    return text if len(text) <= width else text[: width - 3] + "..."
+
+
 def _open_store(out, config, resume) -> pathlib.Path:
     """Check (or create) the study folder; process 0 does it, the others wait at a barrier."""
     out = pathlib.Path(out)
@@ -212,10 +217,8 @@ def _open_store(out, config, resume) -> pathlib.Path:
             )
         diff = sorted(k for k in set(old) | set(config) if k != "version" and old.get(k) != config.get(k))
         if diff:
-            raise ValueError(
-                f"cannot resume into {str(out)!r}: it was made with other settings ({', '.join(diff)} differ); "
-                "nothing there was changed"
-            )
+            said = "; ".join(f"{k}={_short(old.get(k))}, not {_short(config.get(k))}" for k in diff)
+            raise ValueError(f"cannot resume into {str(out)!r}: it was made with {said}; nothing there was changed")
     else:
         (out / "chunks").mkdir(parents=True, exist_ok=True)
         tmp = cfg_path.with_suffix(".tmp")

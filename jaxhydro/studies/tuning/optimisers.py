@@ -142,7 +142,7 @@ class GuardedState(NamedTuple):
     """`Adam`'s and `Optax`'s state: the transformation's, the step-size factor, the last accepted point."""
 
     inner: Any
-    scale: jax.Array  # the step size's factor, halved at each rejection
+    scale: jax.Array  # the step size's factor, halved at each rejection, regrown after accepted steps
     last_gains: Any  # the gains of the last accepted step, before its update
     last_inner: Any
     rejections: jax.Array  # rejected steps in a row
@@ -163,9 +163,12 @@ class _Guarded(Optimiser):
     jump_factor: float = 5.0
     max_rejections: int = 10
     check_every: int = 25
+    recovery: float = 1.25
 
     def __post_init__(self):
         _check_positive(self, "clip", "jump_factor")
+        if not self.recovery >= 1:
+            raise ValueError(f"{type(self).__name__}: recovery must be >= 1, got {self.recovery!r}")
         for name in ("max_rejections", "check_every"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or v < 1:
@@ -198,7 +201,10 @@ class _Guarded(Optimiser):
             return self.reject(gains, state, reason, k=k)
         updates, inner = self._chain().update(grad, state.inner, gains)
         updates = jax.tree_util.tree_map(lambda u: state.scale * u, updates)
-        out = Step(optax.apply_updates(gains, updates), GuardedState(inner, state.scale, gains, state.inner,
+        # a rejection may come from a hard batch rather than the step, so the step size grows
+        # back once steps are accepted again: repeated rejections cannot stall the run for good
+        scale = jnp.minimum(1.0, state.scale * self.recovery)
+        out = Step(optax.apply_updates(gains, updates), GuardedState(inner, scale, gains, state.inner,
                                                                       jnp.asarray(0)))  # fmt: skip
         if k % self.check_every == 0 and gnorm > 0:
             check = _directional_check(objective, gains, grad, draws)
@@ -226,8 +232,9 @@ class Adam(_Guarded):
 
     A step whose cost jumps past `jump_factor` x the median of the last accepted steps (a
     chattering cliff), or whose gradient norm exceeds 1,000 x their median, is rejected: the
-    gains go back to where the last accepted step started and the step size is halved;
-    `max_rejections` in a row end the run. Every `check_every` steps a central difference
+    gains go back to where the last accepted step started and the step size is halved,
+    to grow back by `recovery` per accepted step (up to its start); `max_rejections` in a
+    row end the run. Every `check_every` steps a central difference
     along the gradient tells whether it still describes the cost (past the chattering
     boundary the loop is chaotic and it does not).
 
@@ -237,6 +244,7 @@ class Adam(_Guarded):
         jump_factor: a cost above this x the recent accepted steps' median is rejected.
         max_rejections: rejected steps in a row that end the run.
         check_every: steps between directional finite-difference checks of the gradient.
+        recovery: the step size's factor after each accepted step (>= 1; 1: no regrowth).
     """
 
     name: ClassVar[str] = "adam"
@@ -261,6 +269,7 @@ class Optax(_Guarded):
         jump_factor: as `Adam`'s.
         max_rejections: as `Adam`'s.
         check_every: as `Adam`'s.
+        recovery: as `Adam`'s.
     """
 
     name: ClassVar[str] = "optax"
