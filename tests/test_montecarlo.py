@@ -311,3 +311,16 @@ def test_balanced_chunks_keep_the_count_and_cap_and_drop_the_padding():
                 assert k <= max(chunk, d) and chunks == -(-n // chunk)  # never larger, never more chunks
                 assert chunks * k - n < chunks * d  # padding below one device row per chunk
     assert montecarlo.balanced_chunk(10_000, 2048, 2) == 2000
+
+
+def test_the_terminal_table_counts_rejected_apart_from_failed():
+    """Rejected samples (parameters out of range, never simulated) are not failures of a controller."""
+    from jaxhydro.studies import robustness
+
+    stats = dict(q50=1e-3, q99=2e-3, max=3e-3)
+    summary = dict(n_samples=10, wall_s=1.0, trajectories_per_s=10.0, controllers={"pismc": dict(
+        n_finished=6, n_failed=4, failures={"overpressure": 1, "rejected": 3}, n_chattering=0,
+        worst_joint_max_error_rad=stats, worst_joint_rms_error_rad=stats)})  # fmt: skip
+    head, _, row, *_ = robustness.table(summary).splitlines()
+    assert head.split()[:5] == ["controller", "finished", "failed", "rejected", "chatter"]
+    assert row.split()[:5] == ["pismc", "6", "1", "3", "0"]

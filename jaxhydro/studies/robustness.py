@@ -151,14 +151,15 @@ def run(plant, controllers: dict, reference, uncertainty, n_samples, *, out, gra
 
 def table(summary: dict) -> str:
     """A short terminal table of a summary."""
-    head = f"{'controller':<10}{'finished':>9}{'failed':>7}{'chatter':>8}{'max err median':>16}{'q99':>9}{'max':>9}" \
-           f"{'rms err median':>16}   (mrad)"  # fmt: skip
+    head = f"{'controller':<10}{'finished':>9}{'failed':>7}{'rejected':>9}{'chatter':>8}{'max err median':>16}" \
+           f"{'q99':>9}{'max':>9}{'rms err median':>16}   (mrad)"  # fmt: skip
     lines = [head, "-" * len(head)]
     for c, s in summary["controllers"].items():
         mx, rms = s["worst_joint_max_error_rad"], s["worst_joint_rms_error_rad"]
         f = lambda v: f"{1e3 * v:.3f}" if v is not None else "-"
-        lines.append(f"{c:<10}{s['n_finished']:>9}{s['n_failed']:>7}{s['n_chattering']:>8}{f(mx['q50']):>16}"
-                     f"{f(mx['q99']):>9}{f(mx['max']):>9}{f(rms['q50']):>16}")  # fmt: skip
+        rejected = s.get("failures", {}).get("rejected", 0)  # parameters out of range: never simulated
+        lines.append(f"{c:<10}{s['n_finished']:>9}{s['n_failed'] - rejected:>7}{rejected:>9}{s['n_chattering']:>8}"
+                     f"{f(mx['q50']):>16}{f(mx['q99']):>9}{f(mx['max']):>9}{f(rms['q50']):>16}")  # fmt: skip
         wc = s.get("worst_case")
         if wc:
             lines.append(f"{'':<10}worst case by gradient: {1e3 * wc['found']:.3f} mrad ({wc['rollouts']} rollouts) "
