@@ -1,7 +1,7 @@
 """The few places where jaxhydro reaches past JAX's and equinox's public API, in one module.
 
 Each function names what it relies on and what it does where that is gone, and
-`tests/test_compat.py` checks each against the installed releases, so an upgrade that
+`tests/test_xla.py` checks each against the installed releases, so an upgrade that
 removes one fails there, not deep inside a rollout.
 """
 
@@ -43,7 +43,7 @@ def backends_initialized() -> bool:
     no longer take effect).
 
     Uses `jax._src.xla_bridge.backends_are_initialized`; where that is missing, False
-    (jaxhydro then sets its flags, and XLA ignores them if it has started).
+    (jaxhydro then tries its settings, and warns where JAX refuses them).
 
     Returns:
         True once the first computation has started a backend.

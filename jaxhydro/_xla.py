@@ -68,7 +68,7 @@ def xla_flags(devices: int | None = None, fast_compile: bool = False) -> str:
         The flags, space-separated; only the device count on jaxlib releases the other
         flags were not checked on.
     """
-    flags = [f"--xla_force_host_platform_device_count={devices or os.cpu_count() or 1}"]
+    flags = [f"--xla_force_host_platform_device_count={devices or _cores()}"]
     if _checked():
         flags.extend(CPU_FLAGS + SMALL_LOOP_FLAGS + (FAST_COMPILE_FLAGS if fast_compile else ()))
     return " ".join(flags)
@@ -112,9 +112,21 @@ def configure(fast_compile: bool | None = None) -> bool:
     flags = _compiler_flags(bool(fast_compile))
     if flags and (fast_compile is not None or not inherited):
         os.environ["XLA_FLAGS"] = os.environ[_MARK] = flags
-    if "JAX_NUM_CPU_DEVICES" not in os.environ:
-        jax.config.update("jax_num_cpu_devices", os.cpu_count() or 1)
+    if "JAX_NUM_CPU_DEVICES" not in os.environ and jax.config.jax_num_cpu_devices < 0:  # unless the user chose
+        try:
+            jax.config.update("jax_num_cpu_devices", _cores())
+        except RuntimeError:  # the backend started after all (where JAX cannot tell beforehand)
+            _warn_started()
+            return False
     return True
+
+
+def _cores() -> int:
+    """The CPUs this process may run on (a container's limit, not the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 @functools.cache
@@ -123,7 +135,7 @@ def _warn_started() -> None:
         "jaxhydro was imported after JAX started its backend, so XLA runs without jaxhydro's "
         "settings (one CPU device, small batches up to 10x slower): import jaxhydro before any JAX "
         "computation, or start Python with XLA_FLAGS set to jaxhydro.xla_flags() "
-        "(JAXHYDRO_CONFIGURE_XLA=0 silences this)", stacklevel=3)
+        "(JAXHYDRO_CONFIGURE_XLA=0 silences this)", stacklevel=4)
 
 
 def small_loops_in(flags: str) -> bool:

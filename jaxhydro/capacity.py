@@ -12,6 +12,7 @@ says so before anything is simulated, naming the joint and by how much.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import equinox as eqx
 import jax
@@ -96,6 +97,32 @@ def applies(plant, reference) -> bool:
     return all(is_concrete(x) and np.ndim(x) <= 3 for x in leaves) and np.ndim(plant.n_g) == 1
 
 
+def warn_batch(plants, reference, t_final: float, *, context: str = "simulate_batch") -> None:
+    """Warn where some plants of a batch need more load pressure than their supply (they
+    will stop with "pressure beyond supply", reported per sample).
+
+    Arguments:
+        plants: a `jaxhydro.Plant` with a leading batch axis on every leaf (concrete values).
+        reference: the reference motion.
+        t_final: horizon, s.
+        context: the caller named in the message.
+    """
+    first = jax.tree_util.tree_map(lambda a: a[0], plants)
+    if not applies(first, reference):
+        return
+    with jax.ensure_compile_time_eval():
+        ts = jnp.linspace(0.0, float(t_final), N_TIMES)
+        needed = np.asarray(jax.vmap(lambda p: _peaks(p, reference, ts, kernel_spec(first))[0])(plants))
+    ratio = needed / np.asarray(plants.supply_pressure, float).reshape(len(needed), -1)
+    over = np.flatnonzero(ratio.max(axis=1) > 1)
+    if over.size:
+        worst = int(np.argmax(ratio.max(axis=1)))
+        joint = int(np.argmax(ratio[worst]))
+        warnings.warn(f"{context}: {over.size} of {len(ratio)} plants need more load pressure than their supply "
+                      f"(the worst, sample {worst}, {ratio[worst, joint]:.2f}x on joint {joint + 1}): they will stop "
+                      "with 'pressure beyond supply'", stacklevel=3)  # fmt: skip
+
+
 def check(plant, reference, t_final: float, *, context: str = "simulate") -> None:
     """Raise where the reference needs more load pressure than some actuator's supply.
 
@@ -112,7 +139,8 @@ def check(plant, reference, t_final: float, *, context: str = "simulate") -> Non
         return
     problems = capacity(plant, reference, t_final).problems()
     if problems:
+        escape = "check_capacity=False runs anyway" if context == "simulate" else "for the nominal plant"
         raise ValueError(
             f"{context}: the reference asks more than the actuators can give: {problems}; use larger motors "
-            "(D_m), a higher supply pressure (Ps) or a slower or lighter motion (check_capacity=False runs anyway)"
+            f"(D_m), a higher supply pressure (Ps) or a slower or lighter motion ({escape})"
         )

@@ -426,3 +426,23 @@ def test_overridden_dynamics_never_run_on_the_fast_kernel(plant10, pismc):
     with pytest.raises(ValueError, match="kernel='fast' cannot run this rollout: CoulombPlant.motor_jerk"):
         jh.simulate(friction, pismc, REF, t_final=T_SHORT, kernel="fast")
     assert jh.capacity.capacity(friction, REF, T_SHORT).ratio.shape == (3,)  # the check calls its own P_L
+    # the same friction from a mixin: found wherever in the class's MRO it comes from
+    mixed = type("MixedPlant", (_CoulombMixin, jh.Plant), {})(plant10.arm, plant10.actuators, plant10.gravity,
+                                                               plant10.u_max)  # fmt: skip
+    from jaxhydro.kernels.plant import overridden_dynamics
+
+    assert overridden_dynamics(mixed) == ["_CoulombMixin.motor_jerk"] and overridden_dynamics(plant10) == []
+
+
+class _CoulombMixin:
+    def motor_jerk(self, x, u):
+        return super().motor_jerk(x, u) - 2e4 * jnp.tanh(self.split(x)[1] / 1e-2)
+
+
+def test_a_batch_warns_of_its_plants_beyond_the_actuators(pismc):
+    """simulate_batch reports, not refuses: a warning names how many plants and the worst,
+    and those samples stop with pressure beyond supply."""
+    plants = jax.vmap(lambda xi: jh.default_plant(payload=xi))(jnp.array([0.0, 200.0]))
+    with pytest.warns(UserWarning, match=r"simulate_batch: 1 of 2 plants need more .* \(the worst, sample 1, "):
+        runs = jh.simulate_batch(plants, pismc, REF, t_final=T_SHORT, save_every=100)
+    np.testing.assert_array_equal(runs.status, [jh.Status.FINISHED, jh.Status.OVERPRESSURE])

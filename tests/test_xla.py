@@ -36,13 +36,16 @@ def test_import_configures_xla_unless_the_user_did():
     user's XLA_FLAGS left alone; JAXHYDRO_CONFIGURE_XLA=0 leaves XLA as JAX starts it;
     imported after JAX started: one warning that names the fix."""
     (devices, loops, flags), _ = _probe({})
-    assert int(devices) == (os.cpu_count() or 1) and loops == "True"
+    assert int(devices) == _xla._cores() and loops == "True"
     assert all(f in flags for f in _xla.CPU_FLAGS + _xla.SMALL_LOOP_FLAGS)
     # a child of a process that jaxhydro configured (a test worker, a notebook's kernel)
     # keeps its flags, fast-compile ones included, and gets one device per core too
     fast = " ".join(_xla.xla_flags(fast_compile=True).split()[1:])
     (devices, loops, flags), _ = _probe({"XLA_FLAGS": fast, "JAXHYDRO_XLA_FLAGS": fast})
-    assert (int(devices), loops, flags) == (os.cpu_count() or 1, "True", repr(fast))
+    assert (int(devices), loops, flags) == (_xla._cores(), "True", repr(fast))
+    # a device count the user gave JAX itself is kept
+    (devices, loops, _), _ = _probe({}, before="import jax; jax.config.update('jax_num_cpu_devices', 1)")
+    assert (devices, loops) == ("1", "True")
     user = "--xla_force_host_platform_device_count=1"
     (devices, loops, flags), _ = _probe({"XLA_FLAGS": user})
     assert (devices, loops, flags) == ("1", "False", repr(user))

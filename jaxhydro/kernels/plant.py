@@ -45,11 +45,13 @@ def overridden_dynamics(plant) -> list[str]:
 
     found = []
     for obj, base in ((plant, Plant), (plant.actuators, Actuators), (plant.arm, Arm)):
-        for cls in type(obj).__mro__:
-            if cls is base or not issubclass(cls, base):
-                break
-            found += [f"{cls.__name__}.{name}" for name in vars(cls)
-                      if not name.startswith("__") and name in dir(base) and _is_method(base, name)]  # fmt: skip
+        cls = type(obj)
+        for name in dir(base):  # what the class resolves each of the base's methods to, mixins included
+            if name.startswith("__") or not _is_method(base, name):
+                continue
+            if inspect.getattr_static(cls, name) is not inspect.getattr_static(base, name):
+                owner = next(c for c in cls.__mro__ if name in vars(c))
+                found.append(f"{owner.__name__}.{name}")
     return found
 
 

@@ -133,7 +133,7 @@ def _fast_spec(plant, mode, solver, kernel):
     elif overridden := overridden_dynamics(plant):
         why = f"{', '.join(overridden)} overridden (the fast kernel implements jaxhydro.Plant's own dynamics)"
         if kernel == "auto":
-            warnings.warn(f"jaxhydro.simulate: using the reference rollout: {why}", stacklevel=3)
+            warnings.warn(f"jaxhydro.simulate: using the reference rollout: {why}", stacklevel=4)
     elif mode == "sampled" and solver is not None and not isinstance(solver, RK4):
         why = f"solver={type(solver).__name__} (the fast kernel integrates with RK4)"
     else:
@@ -142,7 +142,7 @@ def _fast_spec(plant, mode, solver, kernel):
         except UnsupportedArm as exc:
             why = str(exc)
             if kernel == "auto":
-                warnings.warn(f"jaxhydro.simulate: using the reference rollout: {why}", stacklevel=3)
+                warnings.warn(f"jaxhydro.simulate: using the reference rollout: {why}", stacklevel=4)
     if kernel == "fast":
         raise ValueError(f"kernel='fast' cannot run this rollout: {why}")
     return None
@@ -312,7 +312,8 @@ def simulate_batch(plants: Plant, controller, reference, t_final: float = 3.0, d
         dt: control period, s.
         mesh: a `jax.sharding.Mesh` with axis 'batch' (default: a 1-D mesh over
             `jax.devices()`); the batch is padded to a multiple of its device count.
-        **kw: other keyword arguments of `simulate`.
+        **kw: other keyword arguments of `simulate`; `check_capacity` (default True) warns
+            where some plants need more load pressure than their supply, instead of refusing.
 
     Returns:
         What ``jax.vmap(lambda p: simulate(p, ...))(plants)`` returns: a `SimResult` with a
@@ -328,7 +329,10 @@ def simulate_batch(plants: Plant, controller, reference, t_final: float = 3.0, d
         if not np.all(geo == geo[:1]):
             raise ValueError("simulate_batch: joint_axis and joint_rotation must be the same for every sample")
     first = jax.tree_util.tree_map(lambda a: a[0], plants)
+    check_capacity = kw.pop("check_capacity", True)
     cfg, spec, x0, max_error = _prepare(first, controller, reference, t_final, dt, **kw)
+    if check_capacity:  # a batch is a study: samples beyond their actuators are reported, not refused
+        capacity.warn_batch(plants, reference, cfg.n_steps * cfg.dt)
     if spec is not None:  # structural zeros: those of every sample
         spec = ArmSpec.from_arm(plants.arm, plants.gravity, batched=True)
     mesh = mesh or Mesh(np.array(jax.devices()), ("batch",))
