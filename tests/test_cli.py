@@ -192,6 +192,7 @@ def test_gains_file_for_a_controller_not_run(tmp_path, capsys):
         (["--tail", "4", "--reduce", "mean"], "--tail needs --reduce cvar"),
         (["--gains", "SCHED", "--schedule", "3"], "already scheduled"),
         (["--max-start-failures", "1.5"], "argument --max-start-failures: must be a finite number in [0, 1], got 1.5"),
+        (["--baselines", "cma-es,simplex"], "argument --baselines: unknown baseline 'simplex'; choose from cma-es,"),
     ],
 )
 def test_tune_bad_input_is_named_before_anything_compiles(args, match, capsys, tmp_path):
@@ -217,6 +218,9 @@ def test_tune_cost_flags_default_to_the_cost_defaults():
     assert f"{cost['bandwidth']:g} x relu(|p| / cap - 1)^2" in flags["pole_cap"].help
     assert flags["method"].choices == list(tuning.OPTIMISERS)  # every optimiser, by its name
     assert flags["max_start_failures"].default == tuning.DEFAULT_MAX_START_FAILURES
+    from jaxhydro.cli.options import BASELINES
+
+    assert tuple(BASELINES) == tuning.BASELINES
 
 
 def test_xla_cpu_flags_reach_jit_as_typed_compiler_options():

@@ -201,7 +201,8 @@ def test_killed_run_resumes_to_the_uninterrupted_result(tmp_path, plant0, pismc,
         monte_carlo(plant0, pismc, REF, unc, N, **kw)
     with pytest.raises(ValueError, match=r"it was made with seed=0, not 1; nothing there was changed"):
         monte_carlo(plant0, pismc, REF, unc, N, seed=1, resume=True, **kw)
-    with pytest.raises(ValueError, match=rf"made with n_samples={N}, not {N + 1}; uncertainty=.*, not .*; nothing"):
+    with pytest.raises(ValueError, match=rf"made with n_samples={N}, not {N + 1}; uncertainty.payload.high=10, not 5; "
+                       r'uncertainty.Bm=\{"dist": "uniform".*, not \(none\); .*nothing there was changed'):
         monte_carlo(plant0, pismc, REF, Uncertainty(payload=Uniform(0, 5)), N + 1, resume=True, **kw)
     assert {p.name: p.stat().st_mtime_ns for p in _chunks(out)} == before
     resumed = monte_carlo(plant0, pismc, REF, unc, N, resume=True, **kw)

@@ -94,6 +94,12 @@ def test_tune_never_returns_worse_than_its_start_and_resumes(plant0, tmp_path, m
         tuning.tune(plant0, "pismc", REF, unc, steps=4, out=tmp_path / "b", resume=True, learning_rate=0.05, **KW)
     with pytest.raises(ValueError, match=r"already holds a tuning run \(checkpoint.json\); pass resume=True"):
         tuning.tune(plant0, "pismc", REF, unc, steps=4, out=tmp_path / "b", **KW)  # never overwritten unasked
+    # a run its optimiser ended (rejections in a row) takes no further step when resumed
+    ends = tuning.Adam(check_every=1, jump_factor=1e-9, max_rejections=1)
+    stopped = tuning.tune(plant0, "pismc", REF, unc, steps=4, out=tmp_path / "c", optimizer=ends, **NO_CHECK)
+    again = tuning.tune(plant0, "pismc", REF, unc, steps=6, out=tmp_path / "c", optimizer=ends, resume=True,
+                        **NO_CHECK)  # fmt: skip
+    assert len(stopped.history) == len(again.history) == 2 and not again.history[-1]["accepted"]
 
 
 def test_a_checkpoint_reads_back_the_state_it_wrote(plant0, tmp_path):

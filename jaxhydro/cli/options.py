@@ -75,6 +75,22 @@ share = number(float, lo=0, hi=1, name="share")  # [0, 1]
 seconds = number(float, lo=0, lo_open=True, unit="s", name="seconds")
 
 
+BASELINES = {"cma-es": "cma", "nelder-mead": "scipy"}  # `tuning.BASELINES`, and the module each needs
+
+
+def baselines(text: str) -> list[str]:
+    """A comma-separated list of derivative-free baselines, each known and installed."""
+    import importlib.util
+
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    for name in names:
+        if name not in BASELINES:
+            raise argparse.ArgumentTypeError(f"unknown baseline {name!r}; choose from {', '.join(BASELINES)}")
+        if importlib.util.find_spec(BASELINES[name]) is None:
+            raise argparse.ArgumentTypeError(f"{name} needs {BASELINES[name]}: pip install 'jaxhydro[tune]'")
+    return names
+
+
 def knots(text: str) -> int:
     """A gain schedule's knot count: 0 (fixed gains) or at least 2."""
     k = nonnegative_int(text)

@@ -97,7 +97,7 @@ def add_parser(sub) -> None:
     options.add_out(t, "tune_out", "gains.json, report.json, history.json and the figures")
     t.add_argument("--resume", action="store_true",
                    help="continue the tuning in --out from its checkpoint (refused if the settings differ)")  # fmt: skip
-    t.add_argument("--baselines", default="",
+    t.add_argument("--baselines", type=options.baselines, default=[],
                    help="also run derivative-free baselines on the same cost and budget: cma-es,nelder-mead "
                    "(needs the tune extra: cma, scipy)")  # fmt: skip
     options.add_quiet(t)
@@ -143,7 +143,7 @@ def run(args) -> int:
                             fresh_samples=not args.fixed_batch, tune_c3=args.tune_c3, method=args.method,
                             vertices=args.vertices, max_step=args.max_step, schedule=args.schedule, tail=args.tail,
                             max_start_failures=args.max_start_failures,
-                            baseline_methods=[m for m in args.baselines.split(",") if m])  # fmt: skip
+                            baseline_methods=args.baselines)  # fmt: skip
     except (ValueError, TypeError) as exc:
         print(f"jaxhydro tune: {exc}", file=sys.stderr)
         return 2

@@ -46,6 +46,7 @@ from .._checks import check_output_folder
 from .._version import __version__
 from ..rollout import Status
 from . import batch as batch_lib
+from .settings import differences
 from .uncertainty import Uncertainty
 
 REJECTED = Status.REJECTED
@@ -197,11 +198,6 @@ def _config(plant, controllers, reference, uncertainty, n_samples, seed, chunk, 
     )  # fmt: skip
 
 
-def _short(value, width: int = 60) -> str:
-    text = json.dumps(value, default=str)
-    return text if len(text) <= width else text[: width - 3] + "..."
-
-
 def _open_store(out, config, resume) -> pathlib.Path:
     """Check (or create) the study folder; process 0 does it, the others wait at a barrier."""
     out = pathlib.Path(out)
@@ -215,10 +211,11 @@ def _open_store(out, config, resume) -> pathlib.Path:
                 f"{str(out)!r} already holds a study (config.json); pass resume=True (--resume) to continue it, "
                 "or choose another output folder"
             )
-        diff = sorted(k for k in set(old) | set(config) if k != "version" and old.get(k) != config.get(k))
+        old.pop("version", None)
+        diff = differences(old, config)
         if diff:
-            said = "; ".join(f"{k}={_short(old.get(k))}, not {_short(config.get(k))}" for k in diff)
-            raise ValueError(f"cannot resume into {str(out)!r}: it was made with {said}; nothing there was changed")
+            raise ValueError(f"cannot resume into {str(out)!r}: it was made with {'; '.join(diff)}; nothing there "
+                             "was changed")  # fmt: skip
     else:
         (out / "chunks").mkdir(parents=True, exist_ok=True)
         tmp = cfg_path.with_suffix(".tmp")

@@ -10,7 +10,6 @@ checkpoint readable. A resume compares the settings and names each that differs.
 from __future__ import annotations
 
 import json
-import math
 import os
 import pathlib
 
@@ -18,63 +17,11 @@ import equinox as eqx
 import jax
 
 from ..._version import __version__
+from ..settings import differences, jsonable
 
 CHECKPOINT = "checkpoint.json"
 _LEAVES = "checkpoint_{:06d}.eqx"
 _PICKLED = "checkpoint.pkl"  # the format before this one: not read
-
-
-def _jsonable(o):
-    return o.item() if hasattr(o, "item") else str(o)
-
-
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict) and v:
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
-def _same(a, b) -> bool:
-    nan = lambda x: isinstance(x, float) and math.isnan(x)
-    return a == b or (nan(a) and nan(b))
-
-
-def _show(v, limit: int = 60) -> str:
-    """A setting's value in a message: numbers to 6 digits, long values cut."""
-    def fmt(x):
-        if isinstance(x, float):
-            return f"{x:.6g}"
-        if isinstance(x, list):
-            return "[" + ", ".join(fmt(y) for y in x) + "]"
-        return json.dumps(x)
-
-    text = fmt(v)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
-def differences(old: dict, new: dict) -> list[str]:
-    """Each setting that differs, as "name=old, not new" (nested settings by dotted names).
-
-    Where the controller differs, its start gains' differences go unsaid (they follow).
-
-    Arguments:
-        old: the settings a folder was made with (as read back from JSON).
-        new: this run's settings.
-
-    Returns:
-        One string per differing setting, in the order of `new`'s settings.
-    """
-    a, b = _flatten(old), _flatten(json.loads(json.dumps(new, default=_jsonable)))
-    missing = object()
-    show = lambda v: "(none)" if v is missing else _show(v)
-    keys = [k for k in dict.fromkeys(list(b) + list(a)) if not _same(a.get(k, missing), b.get(k, missing))]
-    if "controller" in keys:
-        keys = [k for k in keys if not k.startswith("start_gains.")]
-    return [f"{k}={show(a.get(k, missing))}, not {show(b.get(k, missing))}" for k in keys]
 
 
 def load(out, settings: dict, like):
@@ -101,7 +48,7 @@ def load(out, settings: dict, like):
                              "one does not read (start a new --out or drop --resume)")  # fmt: skip
         return None
     doc = json.loads(path.read_text())
-    diff = differences(doc["settings"], settings)
+    diff = differences(doc["settings"], settings, implied={"controller": "start_gains."})
     if diff:
         raise ValueError(f"--resume: {str(out)!r} was made with {'; '.join(diff)} (start a new --out or drop "
                          "--resume)")  # fmt: skip
@@ -126,11 +73,11 @@ def save(out, settings: dict, tree, progress: dict) -> None:
     os.replace(tmp, out / name)
     doc = dict(version=__version__, settings=settings, leaves=name, progress=progress)
     tmp = out / (CHECKPOINT + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=0, default=_jsonable))
+    tmp.write_text(json.dumps(doc, indent=0, default=jsonable))
     os.replace(tmp, out / CHECKPOINT)  # from here on the new leaves are the checkpoint
     for old in out.glob("checkpoint_*.eqx"):
         if old.name != name:
             old.unlink()
     tmp = out / "history.tmp"
-    tmp.write_text(json.dumps(progress["history"], indent=0, default=_jsonable))
+    tmp.write_text(json.dumps(progress["history"], indent=0, default=jsonable))
     os.replace(tmp, out / "history.json")

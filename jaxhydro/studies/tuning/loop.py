@@ -134,20 +134,26 @@ class _Problem:
         return value, aux, grad, dict(gradient=_size(draws), forward=0), {}
 
     def compile(self, gains, check_start: bool):
-        """Start compiling every program the run calls (one thread per core). Returns
-        (wait for the forward pass over the fixed batch or None, wait for all)."""
+        """Start compiling the forward programs the run calls (one thread per core). Returns
+        (wait for the forward pass over the fixed batch or None, compile the gradient and wait
+        for all): a start that fails its check raises before the gradient is compiled, and
+        the process need not wait for that compilation to exit."""
         key = lambda d: tuple((n, np.shape(v)) for n, v in d.items())
         batches = {key(d): d for d in [self.eval_draws] + ([self.fixed] if self.tail or check_start else [])}
         first = key(self.fixed) if key(self.fixed) in batches else None
         order = sorted(batches, key=lambda s: s != first)  # the fixed batch's forward pass first
-        lowerings = [forward.lower(self.objective, gains, batches[s]) for s in order]
-        if self.tail:
-            sub = {n: np.asarray(v)[: self.tail] for n, v in self.fixed.items()}
-            lowerings.append(_weighted_grad.lower(self.objective, gains, sub, jnp.ones(self.tail)))
-        else:
-            lowerings.append(value_and_grad.lower(self.objective, gains, self.fixed))
-        waits = start_compiling(lowerings)
-        return (waits[0] if first is not None else None), lambda: [w() for w in waits]
+        waits = start_compiling(forward.lower(self.objective, gains, batches[s]) for s in order)
+
+        def gradient_and_all():
+            if self.tail:
+                sub = {n: np.asarray(v)[: self.tail] for n, v in self.fixed.items()}
+                lowered = _weighted_grad.lower(self.objective, gains, sub, jnp.ones(self.tail))
+            else:
+                lowered = value_and_grad.lower(self.objective, gains, self.fixed)
+            for wait in waits + start_compiling([lowered]):
+                wait()
+
+        return (waits[0] if first is not None else None), gradient_and_all
 
     def start_failures(self, gains, max_share: float) -> dict:
         """The start gains on the fixed training batch: raise where more than `max_share` fail."""
@@ -195,13 +201,15 @@ class _State:
     history: list = dataclasses.field(default_factory=list)
     warnings: list = dataclasses.field(default_factory=list)
     steps_done: int = 0
+    stopped: bool = False  # the optimiser ended the run: a resume takes no further step
     carried: object = None  # (gains, draws, forward result) of a line search's accepted trial
 
     def tree(self) -> dict:
         return dict(gains=self.gains, state=self.opt, best=self.best)
 
     def progress(self) -> dict:
-        return dict(steps_done=self.steps_done, best_eval=self.best_eval, start_eval=self.start_eval,
+        return dict(steps_done=self.steps_done, stopped=self.stopped, best_eval=self.best_eval,
+                    start_eval=self.start_eval,
                     start_rollouts=self.start_rollouts, start_failures=self.start_failures, warnings=self.warnings,
                     history=self.history)  # fmt: skip
 
@@ -369,13 +377,15 @@ def _steps(problem, optimiser, st: _State, steps, eval_every, checkpoint_every, 
     from tqdm.auto import tqdm
 
     k0 = st.steps_done
+    if st.stopped:  # resumed after the optimiser had ended the run
+        return
     bar = tqdm(range(k0, steps), desc=desc, disable=not progress, initial=k0, total=steps)
     for k in bar:
         rec, stop = _step(problem, optimiser, st, k)
         if stop or (k + 1) % eval_every == 0 or k + 1 == steps:
             st.scored(problem, rec)
         st.history.append(rec)
-        st.steps_done = k + 1
+        st.steps_done, st.stopped = k + 1, bool(stop)
         bar.set_postfix(cost=f"{rec['cost']:.4g}", best=f"{st.best_eval:.4g}")
         if out is not None and (stop or (k + 1) % checkpoint_every == 0 or k + 1 == steps):
             checkpoint.save(pathlib.Path(out), settings, st.tree(), st.progress())

@@ -100,11 +100,13 @@ class Objective(eqx.Module):
         """The batch cost of `gains` over `draws`.
 
         Returns:
-            (cost, aux): aux holds the mean of each cost term, n_failed, the largest margin,
-            n_chattering, and per sample `costs`, `status` and `t_stop` (s).
+            (cost, aux): aux holds the mean of each cost term over the finished plants,
+            n_failed, the largest margin, n_chattering, and per sample `costs`, `status` and
+            `t_stop` (s).
         """
         s = self.per_sample(gains, draws)
-        terms = {k: jnp.mean(v) for k, v in s["terms"].items()}
+        n_ok = jnp.maximum(jnp.sum(s["ok"]), 1)  # the terms' means over the plants that finished
+        terms = {k: jnp.sum(jnp.where(s["ok"], v, 0.0)) / n_ok for k, v in s["terms"].items()}
         priors = self._priors(gains)  # on the gains themselves, not a sample's cost
         terms.update(priors)
         total = self.cost.reduce_batch(s["cost"]) + sum(priors.values())
