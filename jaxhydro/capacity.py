@@ -49,7 +49,14 @@ class Capacity:
         return self.needed_pressure / self.supply_pressure
 
     def problems(self, limit: float = 1.0) -> str:
-        """One line naming every joint whose ratio exceeds `limit`; empty if none does."""
+        """The joints short of capacity.
+
+        Arguments:
+            limit: the largest ratio of needed to available load pressure that is fine.
+
+        Returns:
+            One line naming every joint whose ratio exceeds `limit`; empty if none does.
+        """
         parts = [f"joint {i + 1} needs {self.joint_torque[i]:,.0f} N m at t = {self.time[i]:.2f} s, "
                  f"{self.ratio[i]:.2f}x what its actuator gives (D_m P_s / n_g = {self.joint_capacity[i]:,.0f} N m)"
                  for i in np.flatnonzero(self.ratio > limit)]  # fmt: skip
@@ -90,7 +97,16 @@ def capacity(plant, reference, t_final: float) -> Capacity:
 
 
 def applies(plant, reference) -> bool:
-    """Whether the check can run: a hydraulic plant and a reference whose values are concrete."""
+    """Whether the check can run.
+
+    Arguments:
+        plant: the plant.
+        reference: the reference motion.
+
+    Returns:
+        True for a hydraulic plant (with `n_g`, `actuators`, `load_pressure`) and a
+        reference whose values are concrete and unbatched.
+    """
     if not all(hasattr(plant, a) for a in ("n_g", "actuators", "load_pressure", "supply_pressure")):
         return False
     leaves = jax.tree_util.tree_leaves(eqx.filter((plant, reference), eqx.is_array_like))

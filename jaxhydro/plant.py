@@ -220,6 +220,7 @@ class Plant(AbstractPlant):
         return xs[:, 0], xs[:, 1], xs[:, 2]
 
     def joint_angles(self, x):
+        """q = n_g thm, rad (as `AbstractPlant.joint_angles`)."""
         return self.n_g * self.split(x)[0]
 
     def _input_row_terms(self, x):
@@ -251,6 +252,7 @@ class Plant(AbstractPlant):
         return spd_solve(j_tot, drift + self.actuators.Jm * self.actuators.input_gain(p_load, u) * u)
 
     def rhs(self, x, u):
+        """Xdot of (16): the motor speeds, accelerations and jerks per joint (as `AbstractPlant.rhs`)."""
         _checks.check_shape("u", u, (self.n_joints,))
         _, thm_d, thm_dd = self.split(x)
         jerk = self.motor_jerk(x, u)
@@ -273,6 +275,7 @@ class Plant(AbstractPlant):
         return spd_solve(j_tot, drift), spd_solve(j_tot, jnp.diag(self.actuators.Jm * b))
 
     def load_pressure(self, x):
+        """P_L from the motor state and the arm's inverse dynamics, Pa (as `AbstractPlant.load_pressure`)."""
         thm, thm_d, thm_dd = self.split(x)
         ng = self.n_g
         torque = arm_lib.inverse_dynamics(
@@ -335,12 +338,15 @@ class LinearPlant(AbstractPlant):
         return self.B.shape[-1]
 
     def rhs(self, x, u):
+        """A x + B sat(u) (as `AbstractPlant.rhs`)."""
         return self.A @ x + self.B @ saturate(u, self.u_max)
 
     def joint_angles(self, x):
+        """q = n_g thm, rad (as `AbstractPlant.joint_angles`)."""
         return self.n_g * x.reshape(self.n_joints, 3)[:, 0]
 
     def load_pressure(self, x):
+        """Zero: a linear plant has no hydraulics (as `AbstractPlant.load_pressure`)."""
         return jnp.zeros(self.n_joints, dtype=x.dtype)
 
     @property

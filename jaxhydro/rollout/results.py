@@ -43,7 +43,14 @@ class Status(enum.IntEnum):
 
     @classmethod
     def describe(cls, code) -> str:
-        """The label of an integer code (a traced-free array scalar or int)."""
+        """The label of a code.
+
+        Arguments:
+            code: an int or a concrete array scalar (`SimResult.status`).
+
+        Returns:
+            The member's `label` ("pressure beyond supply").
+        """
         return cls(int(code)).label
 
 
