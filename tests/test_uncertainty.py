@@ -150,3 +150,18 @@ def test_vertices_are_the_corners_of_the_support_box(plant0):
     assert len({(float(some["payload"][i]), float(some["beta_e"][i]), float(some["Kt"][i, 0])) for i in range(5)}) == 5
     with pytest.raises(ValueError, match="max_vertices must be an integer >= 1"):
         unc.vertices(plant0, max_vertices=0)
+
+
+def test_arm_symbols_refuse_an_arm_subclass():
+    """Sampling m2 rebuilds the default arm: on an Arm subclass (its own dynamics) that
+    would silently drop the subclass, so it is refused by name."""
+    import dataclasses
+
+    from jaxhydro.studies import parameters
+
+    base = jh.default_plant()
+    sub = type("StiffArm", (jh.Arm,), {})(**{f.name: getattr(base.arm, f.name) for f in dataclasses.fields(base.arm)})
+    plant = jh.Plant(sub, base.actuators, base.gravity, base.u_max)
+    with pytest.raises(ValueError, match=r"another chain \(StiffArm\)"):
+        parameters.check_plant(plant, ["m2"])
+    parameters.check_plant(base, ["m2"])  # the default arm itself is fine

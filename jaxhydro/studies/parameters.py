@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..actuator import ACTUATOR_SYMBOLS
-from ..arm import anthropomorphic_arm
+from ..arm import Arm, anthropomorphic_arm
 from ..plant import ARM_SYMBOLS, Plant
 
 
@@ -135,10 +135,12 @@ def check_plant(plant: Plant, names) -> None:
             np.allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
             for a, b in zip(jax.tree_util.tree_leaves(arm), jax.tree_util.tree_leaves(rebuilt))
         )
-        if not same:
+        if not same or type(arm) is not Arm:  # a subclass's own dynamics would be lost in the rebuild
             raise ValueError(
                 f"uncertainty on {arm_names}: these are symbols of the default anthropomorphic arm "
-                "(jaxhydro.default_plant); this plant's arm is another chain. Vary its leaves directly instead."
+                "(jaxhydro.default_plant); this plant's arm is another chain"
+                + (f" ({type(arm).__name__})" if type(arm) is not Arm else "")
+                + ". Vary its leaves directly instead."
             )
     if "g" in names and not np.allclose(np.asarray(plant.gravity)[:2], 0.0):
         raise ValueError("uncertainty on 'g' needs gravity along -z (as default_plant builds it)")
