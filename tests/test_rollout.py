@@ -432,6 +432,11 @@ def test_overridden_dynamics_never_run_on_the_fast_kernel(plant10, pismc):
     from jaxhydro.kernels.plant import overridden_dynamics
 
     assert overridden_dynamics(mixed) == ["_CoulombMixin.motor_jerk"] and overridden_dynamics(plant10) == []
+    from jaxhydro.studies.batch import SampleRollout
+
+    with pytest.warns(UserWarning, match=r"the study uses the reference rollout: _CoulombMixin.motor_jerk"):
+        study = SampleRollout.build(mixed, pismc, REF, jh.Uncertainty.paper_default(), T_SHORT)
+    assert study.spec is None
 
 
 class _CoulombMixin:

@@ -91,7 +91,8 @@ class SampleRollout(eqx.Module):
         probes = [{k: (lo if i == 0 else hi) for k, (lo, hi) in support.items()} for i in (0, 1)]
         try:
             spec = _probe_spec(plant, probes)
-        except UnsupportedArm:
+        except UnsupportedArm as exc:
+            warnings.warn(f"the study uses the reference rollout: {exc}", stacklevel=3)
             spec = None
         return cls(plant, controller, reference, x0, max_error, cfg, spec)
 
