@@ -249,8 +249,10 @@ def _refs(ref, n_g, n_steps, dt):
     return [reference(ref, k * dt, n_g) for k in range(n_steps + 1)]
 
 
-def numpy_rollout(plant, ctrl, ref, payloads, t_final=3.0, dt=1e-3):
-    """The sampled loop over a batch of payloads; returns joint angles (S, B, N)."""
+def numpy_rollout(plant, ctrl, ref, payloads, t_final=3.0, dt=1e-3, delay=0):
+    """The sampled loop over a batch of payloads; returns joint angles (S, B, N). With
+    `delay`, the command applied in period k is the one computed at sample k - delay (zero
+    before the first)."""
     npl, c = NumpyPlant(plant, payloads), NumpyPISMC(ctrl)
     n_steps = int(round(t_final / dt))
     refs = _refs(ref, c.n_g, n_steps, dt)
@@ -258,7 +260,7 @@ def numpy_rollout(plant, ctrl, ref, payloads, t_final=3.0, dt=1e-3):
     x = np.tile(refs[0][0], (b, 1))
     eta = np.zeros((b, npl.n))
     rate_prev = (x - refs[0][0]) @ c.lgain.T
-    qs = []
+    qs, pending = [], [np.zeros((b, npl.n))] * delay
     for k in range(n_steps + 1):
         xd, jd = refs[k]
         rate = (x - xd) @ c.lgain.T
@@ -268,7 +270,8 @@ def numpy_rollout(plant, ctrl, ref, payloads, t_final=3.0, dt=1e-3):
         qs.append(npl.n_g * x.reshape(b, npl.n, 3)[..., 0])
         if k == n_steps:
             break
-        u = c.law(x, xd, jd, eta)
+        pending.append(c.law(x, xd, jd, eta))
+        u = pending.pop(0)
         x = _rk4(lambda y: npl.rhs(y, u), x, dt)
     return np.stack(qs)
 

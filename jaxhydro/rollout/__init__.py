@@ -74,6 +74,7 @@ class RolloutConfig:
     atol: float
     checkpoint: bool
     max_solver_steps: int
+    delay: int = 0  # control periods between a measurement and the command computed from it
 
 
 def _seconds(name, v) -> float:
@@ -89,7 +90,7 @@ def _seconds(name, v) -> float:
     return float(arr)
 
 
-def _check_config(t_final, dt, substeps, mode, save_every, max_error):
+def _check_config(t_final, dt, substeps, mode, save_every, max_error, delay=0):
     t_final, dt = _seconds("t_final", t_final), _seconds("dt", dt)
     if t_final < dt:
         raise ValueError(f"t_final ({t_final} s) must be at least dt ({dt} s)")
@@ -106,6 +107,10 @@ def _check_config(t_final, dt, substeps, mode, save_every, max_error):
         )
     if not max_error > 0:
         raise ValueError(f"max_error must be > 0 rad, got {max_error!r}")
+    if not isinstance(delay, (int, np.integer)) or isinstance(delay, bool) or delay < 0:
+        raise ValueError(f"delay must be a whole number of control periods >= 0, got {delay!r}")
+    if delay and mode != "sampled":
+        raise ValueError(f"delay={delay} needs mode='sampled' (a delay is counted in control periods)")
     return n_steps, t_final, dt
 
 
@@ -167,6 +172,7 @@ def simulate(
     max_solver_steps: int = 1_000_000,
     kernel: str = "auto",
     check_capacity: bool = True,
+    delay: int = 0,
 ) -> SimResult:
     """Run the closed loop from t = 0 to t_final.
 
@@ -197,6 +203,9 @@ def simulate(
             apply) or "reference".
         check_capacity: refuse a reference that needs more load pressure than some
             actuator's supply (False: run anyway; it will stop with `Status.OVERPRESSURE`).
+        delay: whole control periods between a measurement and its command (sampled mode):
+            the command applied over [t_k, t_k+1) is the one computed from the state at
+            t_(k - delay), zero before; the controller's own state advances every period.
 
     Returns:
         A `SimResult`: saved samples (t, q, q_ref, u, sigma, load_pressure), `status`,
@@ -209,7 +218,7 @@ def simulate(
     cfg, spec, x0, max_error = _prepare(
         plant, controller, reference, t_final, dt, substeps=substeps, mode=mode, x0=x0, save_every=save_every,
         solver=solver, rtol=rtol, atol=atol, max_error=max_error, checkpoint=checkpoint,
-        max_solver_steps=max_solver_steps, kernel=kernel, check_capacity=check_capacity,
+        max_solver_steps=max_solver_steps, kernel=kernel, check_capacity=check_capacity, delay=delay,
     )  # fmt: skip
     return run_prepared(plant, controller, reference, x0, max_error, cfg, spec)
 
@@ -258,11 +267,11 @@ def run_prepared(plant, controller, reference, x0, max_error, cfg, spec):
 
 def _prepare(plant, controller, reference, t_final, dt, *, substeps=1, mode="sampled", x0=None, save_every=1,
              solver=None, rtol=1e-9, atol=1e-9, max_error=float(np.pi), checkpoint=False,
-             max_solver_steps=1_000_000, kernel="auto", spec=None, check_capacity=False):  # fmt: skip
+             max_solver_steps=1_000_000, kernel="auto", spec=None, check_capacity=False, delay=0):  # fmt: skip
     """Check every setting (before anything is traced); return (cfg, spec or None, x0, max_error).
     With `check_capacity`, also the reference against the actuators (`capacity.check`)."""
     _check_arguments(plant, controller, reference)
-    n_steps, t_final, dt = _check_config(t_final, dt, substeps, mode, save_every, max_error)
+    n_steps, t_final, dt = _check_config(t_final, dt, substeps, mode, save_every, max_error, delay)
     if kernel not in KERNELS:
         raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
     n = plant.n_joints
@@ -277,7 +286,7 @@ def _prepare(plant, controller, reference, t_final, dt, *, substeps=1, mode="sam
     cfg = RolloutConfig(
         n_steps=n_steps, dt=dt, substeps=int(substeps), mode=mode,
         save_every=int(save_every), solver=solver, rtol=float(rtol), atol=float(atol),
-        checkpoint=bool(checkpoint), max_solver_steps=int(max_solver_steps),
+        checkpoint=bool(checkpoint), max_solver_steps=int(max_solver_steps), delay=int(delay),
     )  # fmt: skip
     if x0 is None:
         x0 = reference.motor_state(jnp.zeros((), dtype=controller.n_g.dtype), controller.n_g)[0]

@@ -248,8 +248,12 @@ def _rollout(plant, controller, reference, x0, max_error, *, cfg, spec, one_loop
         and nothing is counted."""
         k = k if valid is True else jnp.minimum(k, cfg.n_steps)
         t = k * dt
+        cstate, pending = cstate if cfg.delay else (cstate, None)
         u_cmd, info, cstate_new = controller.step_desired(cstate, t, jnp.stack(x), xd_tab[k], jd_tab[k])
         u_cmd = tuple(u_cmd[i] for i in range(n))
+        if cfg.delay:  # the command of `delay` periods ago is applied; this one waits its turn
+            u_cmd, pending = pending[0], pending[1:] + (u_cmd,)
+            cstate_new = (cstate_new, pending)
         u = tuple(saturate(v, u_max) for v in u_cmd)
         if advance and one_loop:  # P_L from the period's first RK4 stage
             x_next, p_l = period(x, u)
@@ -303,6 +307,8 @@ def _rollout(plant, controller, reference, x0, max_error, *, cfg, spec, one_loop
     n_blocks = cfg.n_steps // cfg.save_every + final_in_loop
     x = tuple(x0[i] for i in range(3 * n))
     cstate = controller.init(jnp.zeros((), dtype), x0, reference)
+    if cfg.delay:  # the commands computed but not yet applied, oldest first: zero before the start
+        cstate = (cstate, tuple((jnp.zeros((), dtype),) * n for _ in range(cfg.delay)))
     t_final = cfg.n_steps * dt
     carry = (x, cstate, jnp.asarray(Status.FINISHED), t_final, Acc.zeros(jnp.stack(kern.split(x)[0])))
     z = jnp.zeros((), dtype)

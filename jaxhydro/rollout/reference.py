@@ -79,7 +79,11 @@ def simulate_reference(plant, controller, reference, x0, max_error, cfg, spec=No
     def observe(t, x, cstate, status, t_stop, acc):
         """The sample at time t: control, checks, statistics. Returns the sample's
         record, whether the run is still alive, and the updated bookkeeping."""
+        cstate, pending = cstate if cfg.delay else (cstate, None)
         u_cmd, info, cstate_new = controller.step(cstate, t, x, reference)
+        if cfg.delay:  # the command of `delay` periods ago is applied; this one waits its turn
+            u_cmd, pending = pending[0], jnp.concatenate([pending[1:], u_cmd[None]])
+            cstate_new = (cstate_new, pending)
         u = saturate(u_cmd, plant.input_limit)
         q, q_ref, p_l = plant.joint_angles(x), reference(t)[0], plant.load_pressure(x)
         code = sample_check(x, q - q_ref, p_l, plant.supply_pressure, max_error)
@@ -104,6 +108,8 @@ def simulate_reference(plant, controller, reference, x0, max_error, cfg, spec=No
         return carry, jax.tree_util.tree_map(lambda a: a[0], records)
 
     cstate = controller.init(jnp.zeros((), dtype), x0, reference)
+    if cfg.delay:  # the commands computed but not yet applied, oldest first: zero before the start
+        cstate = (cstate, jnp.zeros((cfg.delay, plant.n_joints), dtype))
     t_final = cfg.n_steps * dt
     carry = (x0, cstate, jnp.asarray(Status.FINISHED), t_final, Acc.zeros(jnp.zeros(plant.n_joints, dtype)))
     carry = batched_like(carry, (plant, controller, reference, x0))
