@@ -459,16 +459,17 @@ def test_a_delayed_loop_applies_the_command_of_delay_periods_ago(plant10, pismc)
     implementation of the same loop) agree; delay=0 is the undelayed loop exactly."""
     from benchmarks import numpy_model
 
-    t = 0.3
+    t = T_SHORT  # the horizon of the file's other short runs: their programs serve here too
     plain, none = (jh.simulate(plant10, pismc, REF, t_final=t, **kw) for kw in ({}, dict(delay=0)))
     np.testing.assert_array_equal(plain.x, none.x)
     fast, ref = (jh.simulate(plant10, pismc, REF, t_final=t, delay=2, kernel=k) for k in ("fast", "reference"))
     np.testing.assert_allclose(fast.x, ref.x, rtol=0, atol=1e-11 * float(jnp.abs(ref.x).max()))
     np.testing.assert_array_equal(fast.u[:2], 0.0)  # nothing computed yet reaches the valve
-    q = numpy_model.numpy_rollout(jh.default_plant(), pismc, REF, np.array([10.0]), t_final=t, delay=2)[:, 0]
-    k = int(np.searchsorted(np.asarray(fast.t), float(fast.t_stop))) + 1  # the rollout freezes a failed run
-    assert k > 100  # (two periods' delay drives joint 1's load pressure to the supply within 0.2 s)
-    np.testing.assert_allclose(fast.q[:k], q[:k], rtol=0, atol=1e-10)
+    # the NumPy loop is slow: its first 0.1 s (two periods' delay drives joint 1's load pressure
+    # to the supply within 0.2 s, where the rollout stops and freezes the run)
+    q = numpy_model.numpy_rollout(jh.default_plant(), pismc, REF, np.array([10.0]), t_final=0.1, delay=2)[:, 0]
+    assert float(fast.t_stop) > 0.1
+    np.testing.assert_allclose(fast.q[: len(q)], q, rtol=0, atol=1e-10)
     assert np.abs(np.asarray(fast.q - plain.q)).max() > 1e-7  # the delay changes the motion
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError, match="delay must be a whole number of control periods >= 0"):
