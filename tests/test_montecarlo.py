@@ -325,3 +325,16 @@ def test_the_terminal_table_counts_rejected_apart_from_failed():
     head, _, row, *_ = robustness.table(summary).splitlines()
     assert head.split()[:5] == ["controller", "finished", "failed", "rejected", "chatter"]
     assert row.split()[:5] == ["pismc", "6", "1", "3", "0"]
+
+
+def test_a_delayed_study_runs_each_sample_as_simulate_does(plant0, pismc):
+    """monte_carlo(delay=1): each sample's metrics are its own simulate(delay=1)'s."""
+    unc = Uncertainty(payload=Uniform(0.0, 10.0))
+    mc = monte_carlo(plant0, pismc, REF, unc, 4, chunk=4, t_final=0.2, delay=1, progress=False)
+    for i, xi in enumerate(mc.values["payload"]):
+        r = jh.simulate(plant0.with_payload(float(xi)), pismc["pismc"], REF, t_final=0.2, delay=1)
+        np.testing.assert_allclose(mc.metrics["pismc"]["max_error"][i], r.summary.max_error, rtol=1e-9)
+    ideal = monte_carlo(plant0, pismc, REF, unc, 4, chunk=4, t_final=0.2, progress=False)
+    assert np.abs(ideal.metrics["pismc"]["max_error"] - mc.metrics["pismc"]["max_error"]).max() > 1e-7
+    with pytest.raises(ValueError, match="delay must be a whole number of control periods >= 0"):
+        monte_carlo(plant0, pismc, REF, unc, 4, delay=-1)

@@ -79,13 +79,14 @@ class SampleRollout(eqx.Module):
 
     @classmethod
     def build(cls, plant, controller, reference, uncertainty, t_final=3.0, dt=1e-3, *, save_every=1,
-              checkpoint=False, max_error=float(np.pi)):  # fmt: skip
-        """Check the settings (before anything compiles) and fix the static parts."""
+              checkpoint=False, max_error=float(np.pi), delay=0):  # fmt: skip
+        """Check the settings (before anything compiles) and fix the static parts (`delay`:
+        control periods between a measurement and its command, as in `jaxhydro.simulate`)."""
         parameters.check_plant(plant, uncertainty.names)
         check_study_capacity(plant, reference, uncertainty, t_final)
         cfg, _, x0, max_error = _prepare(
             plant, controller, reference, t_final, dt, save_every=save_every, checkpoint=checkpoint,
-            max_error=max_error, kernel="reference",
+            max_error=max_error, kernel="reference", delay=delay,
         )  # fmt: skip
         support = uncertainty.support(plant)
         probes = [{k: (lo if i == 0 else hi) for k, (lo, hi) in support.items()} for i in (0, 1)]

@@ -189,8 +189,10 @@ def write_samples_csv(path, columns: dict) -> None:
     os.replace(tmp, path)
 
 
-def _config(plant, controllers, reference, uncertainty, n_samples, seed, chunk, t_final, dt, envelope_every):
-    return dict(
+def _config(plant, controllers, reference, uncertainty, n_samples, seed, chunk, t_final, dt, envelope_every,
+            delay=0):
+    realism = dict(delay=int(delay)) if delay else {}  # an ideal loop's config as it always was
+    return dict(**realism,
         n_samples=int(n_samples), seed=int(seed), chunk=int(chunk), t_final=float(t_final), dt=float(dt),
         envelope_every=int(envelope_every), uncertainty=uncertainty.to_json(),
         controllers={name: fingerprint(c) for name, c in controllers.items()},
@@ -273,7 +275,7 @@ def run_chunk(programs, uncertainty, plant, key, indices, devices=None):
 def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n_samples: int, *, seed: int = 0,
                 chunk: int = 2048, out=None, resume: bool = False, t_final: float = 3.0, dt: float = 1e-3,
                 envelope_every: int = 10, max_error: float = float(np.pi), progress: bool = True,
-                devices=None) -> MonteCarloResult:  # fmt: skip
+                devices=None, delay: int = 0) -> MonteCarloResult:  # fmt: skip
     """Run `n_samples` closed loops per controller (`controllers`: name -> designed controller).
 
     Arguments:
@@ -295,6 +297,7 @@ def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n
         max_error: a sample whose error passes this (rad) has diverged.
         progress: show a progress bar.
         devices: the devices to shard a chunk over (default: this process's).
+        delay: control periods between a measurement and its command (`jaxhydro.simulate`).
 
     Returns:
         A `MonteCarloResult`. Every setting is checked before anything compiles.
@@ -307,13 +310,14 @@ def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n
         raise ValueError("controllers must name at least one designed controller")
     rollouts = {
         name: batch_lib.SampleRollout.build(plant, c, reference, uncertainty, t_final, dt, save_every=envelope_every,
-                                            max_error=max_error)  # fmt: skip
+                                            max_error=max_error, delay=delay)  # fmt: skip
         for name, c in controllers.items()
     }
     cfg = next(iter(rollouts.values())).cfg
     check_settings(n_samples, chunk, cfg.n_steps, plant.n_joints, envelope_every)
     chunk = balanced_chunk(n_samples, chunk, len(devices or jax.local_devices()))
-    config = _config(plant, controllers, reference, uncertainty, n_samples, seed, chunk, t_final, dt, envelope_every)
+    config = _config(plant, controllers, reference, uncertainty, n_samples, seed, chunk, t_final, dt, envelope_every,
+                     delay)
     if out is None and jax.process_count() > 1:
         raise ValueError("a study over several processes needs an output folder (out) that all of them share")
     store = _open_store(out, config, resume) if out is not None else None

@@ -57,7 +57,7 @@ def use_segments(n_steps: int, batch: int | None = None) -> bool:
 
 
 def gradient_rollout(plant, controller, reference, uncertainty, t_final=3.0, dt=1e-3,
-                     checkpoint: bool | None = None, batch: int | None = None) -> SampleRollout:  # fmt: skip
+                     checkpoint: bool | None = None, batch: int | None = None, delay: int = 0) -> SampleRollout:  # fmt: skip
     """A sample's closed loop for gradients, nothing saved along the way.
 
     Reverse mode keeps each step's carry and its RK4 stages' jerks
@@ -77,6 +77,7 @@ def gradient_rollout(plant, controller, reference, uncertainty, t_final=3.0, dt=
             per-step scheme would keep more than `SEGMENTS_FROM_BYTES` for `batch` samples
             (`use_segments`).
         batch: the most samples differentiated at once.
+        delay: control periods between a measurement and its command (`jaxhydro.simulate`).
 
     Returns:
         A `jaxhydro.studies.batch.SampleRollout`.
@@ -85,7 +86,7 @@ def gradient_rollout(plant, controller, reference, uncertainty, t_final=3.0, dt=
     if checkpoint is None:
         checkpoint = use_segments(n_steps, batch)
     return SampleRollout.build(plant, controller, reference, uncertainty, t_final, dt, save_every=n_steps,
-                               checkpoint=checkpoint)  # fmt: skip
+                               checkpoint=checkpoint, delay=delay)  # fmt: skip
 
 
 @eqx.filter_jit
