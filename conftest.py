@@ -26,6 +26,6 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
-from jaxhydro._xla import set_default_flags  # noqa: E402 (after the cache settings: JAX reads them on import)
+from jaxhydro import _xla  # noqa: E402 (after the cache settings: JAX reads them on import)
 
-set_default_flags(fast_compile=True)
+_xla.configure(fast_compile=True)

@@ -7,9 +7,9 @@ tuning_step (a step of jaxhydro tune, both reverse-mode schemes) about 3, thunks
 thunks per control period of the forward pass and its gradient, batch --grad-batch,
 the first of --horizons) about 1).
 
-The suite runs with one XLA host device per CPU core (it sets
-XLA_FLAGS=--xla_force_host_platform_device_count=<cores> unless XLA_FLAGS is
-set), so that throughput can be measured on 1 device and sharded over all.
+The suite runs with XLA as jaxhydro configures it for studies (one CPU device per
+core and the package's flags, `jaxhydro.xla_flags()`) unless XLA_FLAGS is set, so that
+throughput can be measured on 1 device and sharded over all.
 Results go to benchmarks/results/<name>.json as each case finishes; rerunning
 resumes (cases already there are kept) unless --fresh. A table is printed and
 benchmarks/results/summary.png drawn at the end.
@@ -68,17 +68,11 @@ def parse(argv):
     return args
 
 
-def host_devices():
-    """One XLA host device per core unless the user set XLA_FLAGS (before JAX starts);
-    XLA's default emitters, as the studies use them."""
-    from jaxhydro._xla import set_default_flags
-
-    set_default_flags()
-
-
 def main(argv=None) -> int:
     args = parse(sys.argv[1:] if argv is None else argv)
-    host_devices()
+    from jaxhydro import _xla
+
+    _xla.configure(fast_compile=False)  # the studies' settings, even under a fast-compiling parent
     import jax
 
     from . import report, suite  # after parsing: bad arguments fail before JAX starts

@@ -54,7 +54,7 @@ def main(argv=None):
     args = p.parse_args(argv)
     if args.batch < 1 or args.horizon <= 0 or args.repeats < 1:
         p.error("--batch and --repeats must be >= 1 and --horizon > 0")
-    _xla.set_default_flags()
+    _xla.configure(fast_compile=False)
 
     import jax
     import numpy as np

@@ -69,13 +69,14 @@ def xla_flags(devices: int | None = None, fast_compile: bool = False) -> str:
         flags were not checked on.
     """
     flags = [f"--xla_force_host_platform_device_count={devices or _cores()}"]
-    if _checked():
-        flags.extend(CPU_FLAGS + SMALL_LOOP_FLAGS + (FAST_COMPILE_FLAGS if fast_compile else ()))
-    return " ".join(flags)
+    return " ".join(flags + _compiler_flags(fast_compile))
 
 
-def _compiler_flags(fast_compile: bool) -> str:
-    return " ".join(xla_flags(fast_compile=fast_compile).split()[1:])
+def _compiler_flags(fast_compile: bool) -> list[str]:
+    """The flags besides the device count (which `configure` sets through JAX's own config)."""
+    if not _checked():
+        return []
+    return list(CPU_FLAGS + SMALL_LOOP_FLAGS + (FAST_COMPILE_FLAGS if fast_compile else ()))
 
 
 def _ours() -> bool:
@@ -109,7 +110,7 @@ def configure(fast_compile: bool | None = None) -> bool:
         _warn_started()
         return False
     inherited = "XLA_FLAGS" in os.environ
-    flags = _compiler_flags(bool(fast_compile))
+    flags = " ".join(_compiler_flags(bool(fast_compile)))
     if flags and (fast_compile is not None or not inherited):
         os.environ["XLA_FLAGS"] = os.environ[_MARK] = flags
     if "JAX_NUM_CPU_DEVICES" not in os.environ and jax.config.jax_num_cpu_devices < 0:  # unless the user chose
@@ -184,8 +185,4 @@ def compiler_options() -> dict:
         options[name] = {"true": True, "false": False}.get(value, int(value) if value.isdigit() else value)
     return options
 
-
-def set_default_flags(fast_compile: bool = False) -> None:
-    """`configure(fast_compile)`, for the CLI, the benchmarks and the test suite."""
-    configure(fast_compile=fast_compile)
 

@@ -81,16 +81,21 @@ def capacity(plant, reference, t_final: float) -> Capacity:
 
     Arguments:
         plant: a `jaxhydro.Plant` (or any plant with `n_g`, `load_pressure`,
-            `supply_pressure` and `actuators.Dm`) with concrete values.
+            `supply_pressure` and `actuators.Dm`) with concrete values; with a leading batch
+            axis on every leaf, each plant of the batch.
         reference: the reference motion (`motor_state(t, n_g)`).
         t_final: horizon, s.
 
     Returns:
-        A `Capacity`, per joint.
+        A `Capacity`, per joint ((N,) arrays; (B, N) for a batch).
     """
+    batched = np.ndim(plant.n_g) == 2
+    one = jax.tree_util.tree_map(lambda a: a[0], plant) if batched else plant
+    spec = kernel_spec(one)
     with jax.ensure_compile_time_eval():  # concrete values, also where the caller is being traced
         ts = jnp.linspace(0.0, float(t_final), N_TIMES)
-        needed, when = (np.asarray(a) for a in _peaks(plant, reference, ts, kernel_spec(plant)))
+        peaks = lambda p: _peaks(p, reference, ts, spec)
+        needed, when = (np.asarray(a) for a in (jax.vmap(peaks)(plant) if batched else peaks(plant)))
     supply = np.broadcast_to(np.asarray(plant.supply_pressure, float), needed.shape)
     per_torque = np.asarray(plant.actuators.Dm, float) / np.asarray(plant.n_g, float)
     return Capacity(needed, supply, when, needed * per_torque, supply * per_torque)
@@ -123,13 +128,9 @@ def warn_batch(plants, reference, t_final: float, *, context: str = "simulate_ba
         t_final: horizon, s.
         context: the caller named in the message.
     """
-    first = jax.tree_util.tree_map(lambda a: a[0], plants)
-    if not applies(first, reference):
+    if not applies(jax.tree_util.tree_map(lambda a: a[0], plants), reference):
         return
-    with jax.ensure_compile_time_eval():
-        ts = jnp.linspace(0.0, float(t_final), N_TIMES)
-        needed = np.asarray(jax.vmap(lambda p: _peaks(p, reference, ts, kernel_spec(first))[0])(plants))
-    ratio = needed / np.asarray(plants.supply_pressure, float).reshape(len(needed), -1)
+    ratio = capacity(plants, reference, t_final).ratio
     over = np.flatnonzero(ratio.max(axis=1) > 1)
     if over.size:
         worst = int(np.argmax(ratio.max(axis=1)))

@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import sys
 
+from .. import _xla
 from .._version import __version__
 from . import bench, montecarlo, options, reproduce, tune
 
@@ -26,15 +27,6 @@ def build_parser() -> options.Parser:
     for verb in VERBS:
         verb.add_parser(sub)
     return p
-
-
-def host_devices(fast_compile: bool = False) -> None:
-    """One XLA host device per CPU core (so batches shard over all cores), and with
-    `fast_compile` XLA's faster-compiling settings (`jaxhydro._xla`), unless the user set
-    XLA_FLAGS. Must run before JAX starts its CPU backend."""
-    from .._xla import set_default_flags
-
-    set_default_flags(fast_compile=fast_compile)
 
 
 def compilation_cache() -> None:
@@ -56,7 +48,7 @@ def main(argv=None) -> int:
     """Run the command line `argv` (default: sys.argv[1:]); returns the exit status."""
     argv = sys.argv[1:] if argv is None else list(argv)
     # reproduce compiles about 40 programs and runs each a few times: compile time dominates
-    host_devices(fast_compile=argv[:1] == ["reproduce"])
+    _xla.configure(fast_compile=argv[:1] == ["reproduce"])  # before JAX starts its backend
     compilation_cache()
     if argv[:1] == ["bench"]:
         return bench.run(argv[1:])

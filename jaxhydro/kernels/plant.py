@@ -57,8 +57,7 @@ def overridden_dynamics(plant) -> list[str]:
 
 def kernel_spec(plant) -> karm.ArmSpec | None:
     """The kernel's `ArmSpec` for `plant`, or None where the kernel does not compute its
-    dynamics (not a `jaxhydro.Plant`, dynamics overridden by a subclass, an arm the kernel
-    cannot fold).
+    dynamics (`kernel_spec_and_reason`).
 
     Arguments:
         plant: any plant.
@@ -66,14 +65,29 @@ def kernel_spec(plant) -> karm.ArmSpec | None:
     Returns:
         The spec, or None (the caller then takes the array implementation).
     """
+    return kernel_spec_and_reason(plant)[0]
+
+
+def kernel_spec_and_reason(plant) -> tuple[karm.ArmSpec | None, str | None]:
+    """The kernel's `ArmSpec` for `plant`, or why the kernel does not compute its dynamics:
+    not a `jaxhydro.Plant`, dynamics overridden by a subclass, or an arm the kernel cannot fold.
+
+    Arguments:
+        plant: any plant.
+
+    Returns:
+        (spec, None), or (None, the reason).
+    """
     from ..plant import Plant
 
-    if isinstance(plant, Plant) and not overridden_dynamics(plant):
-        try:
-            return karm.ArmSpec.from_arm(plant.arm, plant.gravity)
-        except karm.UnsupportedArm:
-            pass
-    return None
+    if not isinstance(plant, Plant):
+        return None, f"the plant is a {type(plant).__name__}, not a hydraulic jaxhydro.Plant"
+    if overridden := overridden_dynamics(plant):
+        return None, f"{', '.join(overridden)} overridden (the fast kernel implements jaxhydro.Plant's own dynamics)"
+    try:
+        return karm.ArmSpec.from_arm(plant.arm, plant.gravity), None
+    except karm.UnsupportedArm as exc:
+        return None, str(exc)
 
 
 def _is_method(cls, name) -> bool:

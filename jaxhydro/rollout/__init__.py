@@ -47,8 +47,8 @@ import numpy as np
 from .. import capacity
 from .._compat import unwrap_jit
 from ..controller import AbstractController
-from ..kernels.arm import ArmSpec, UnsupportedArm
-from ..kernels.plant import overridden_dynamics
+from ..kernels.arm import ArmSpec
+from ..kernels.plant import kernel_spec_and_reason
 from ..plant import AbstractPlant, Plant
 from ..utils import compile_concurrently, gc_paused, staging
 from .fast import simulate_fast
@@ -129,28 +129,19 @@ def _check_arguments(plant, controller, reference):
 
 
 def _fast_spec(plant, mode, solver, kernel):
-    """The ArmSpec for the fast kernel, or None for the reference path (with the reason)."""
+    """The ArmSpec for the fast kernel, or None for the reference path: with a warning where
+    a hydraulic `Plant` cannot take the kernel (`kernel_spec_and_reason`), an error where
+    kernel='fast' asks for it."""
     if kernel == "reference":
         return None
-    why = None
-    if not isinstance(plant, Plant):
-        why = f"the plant is a {type(plant).__name__}, not a hydraulic jaxhydro.Plant"
-    elif overridden := overridden_dynamics(plant):
-        why = f"{', '.join(overridden)} overridden (the fast kernel implements jaxhydro.Plant's own dynamics)"
-        if kernel == "auto":
-            warnings.warn(f"jaxhydro.simulate: using the reference rollout: {why}", stacklevel=4)
-    elif mode == "sampled" and solver is not None and not isinstance(solver, RK4):
-        why = f"solver={type(solver).__name__} (the fast kernel integrates with RK4)"
-    else:
-        try:
-            return ArmSpec.from_arm(plant.arm, plant.gravity)
-        except UnsupportedArm as exc:
-            why = str(exc)
-            if kernel == "auto":
-                warnings.warn(f"jaxhydro.simulate: using the reference rollout: {why}", stacklevel=4)
-    if kernel == "fast":
+    spec, why = kernel_spec_and_reason(plant)
+    if spec is None and kernel == "auto" and isinstance(plant, Plant):
+        warnings.warn(f"jaxhydro.simulate: using the reference rollout: {why}", stacklevel=4)
+    if spec is not None and mode == "sampled" and solver is not None and not isinstance(solver, RK4):
+        spec, why = None, f"solver={type(solver).__name__} (the fast kernel integrates with RK4)"
+    if spec is None and kernel == "fast":
         raise ValueError(f"kernel='fast' cannot run this rollout: {why}")
-    return None
+    return spec
 
 
 def simulate(

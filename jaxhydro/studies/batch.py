@@ -19,7 +19,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .. import _xla, capacity
 from ..kernels.arm import ArmSpec, UnsupportedArm
-from ..kernels.plant import overridden_dynamics
+from ..kernels.plant import kernel_spec_and_reason
 from ..rollout import _prepare, run_prepared
 from ..utils import gc_paused, start_compiling
 from . import parameters
@@ -44,8 +44,9 @@ def _probe_spec(plant, probes):
     """The kernel's ArmSpec for every plant the study may build: an entry is a structural
     zero only if it is zero on the nominal plant and at the ends of every support; raises
     `UnsupportedArm` where the kernel does not apply (e.g. dynamics overridden by a subclass)."""
-    if overridden := overridden_dynamics(plant):
-        raise UnsupportedArm(f"{', '.join(overridden)} overridden")
+    nominal, why = kernel_spec_and_reason(plant)
+    if nominal is None:
+        raise UnsupportedArm(why)
     plants = [plant] + [parameters.apply(plant, v) for v in probes]
     stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *plants)
     return ArmSpec.from_arm(stacked.arm, stacked.gravity, batched=True)

@@ -24,6 +24,27 @@ _LEAVES = "checkpoint_{:06d}.eqx"
 _PICKLED = "checkpoint.pkl"  # the format before this one: not read
 
 
+def open_run(out, settings: dict, like, resume: bool):
+    """A run's folder: its checkpoint where the run resumes (`load`), None for a new run;
+    a new run into a folder that holds one is refused (it is never overwritten unasked).
+
+    Arguments:
+        out: the run's folder.
+        settings: this run's settings.
+        like: a pytree of the leaves' structure.
+        resume: whether the run continues the folder's checkpoint.
+
+    Returns:
+        `load`'s result, or None for a new run.
+    """
+    if resume:
+        return load(out, settings, like)
+    if (pathlib.Path(out) / CHECKPOINT).exists():
+        raise ValueError(f"{str(out)!r} already holds a tuning run ({CHECKPOINT}); pass resume=True (--resume) "
+                         "to continue it, or choose another output folder")  # fmt: skip
+    return None
+
+
 def load(out, settings: dict, like):
     """The checkpoint in `out`, checked against this run's `settings`.
 

@@ -349,10 +349,7 @@ def tune(plant, controller: str, reference, uncertainty, *, method: str | None =
     gains0 = initial_gains(controller, plant, reference, init, tune_c3, schedule, t_final)
     settings = _settings(plant, controller, reference, uncertainty, optimiser, gains0, cost, **run)
     like = dict(gains=gains0, state=optimiser.init(gains0), best=gains0)
-    if out is not None and not resume and (pathlib.Path(out) / checkpoint.CHECKPOINT).exists():
-        raise ValueError(f"{str(out)!r} already holds a tuning run ({checkpoint.CHECKPOINT}); pass resume=True "
-                         "(--resume) to continue it, or choose another output folder")  # fmt: skip
-    restored = checkpoint.load(out, settings, like) if resume and out is not None else None
+    restored = checkpoint.open_run(out, settings, like, resume) if out is not None else None
     problem = _build(plant, reference, uncertainty, gains0, cost, run)
     fixed_ready, all_ready = problem.compile(gains0, check_start=restored is None)
     if restored is not None:
