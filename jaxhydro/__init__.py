@@ -27,6 +27,8 @@ from ._xla import xla_flags
 from .actuator import Actuators
 from .arm import Arm, anthropomorphic_arm
 from .controller import AbstractController, ControlInfo, ControllerState
+from .estimators import AbstractEstimator, ExactState, FilteredDifference, LevantDifferentiator
+from .friction import Friction
 from .ijc import IJC
 from .nominal import nominal_model
 from .pismc import PISMC
@@ -44,16 +46,29 @@ from .plant import (
 from .reference import CycloidalReference
 from .rollout import RK4, SimResult, Status, Summary, compile_ahead, simulate, simulate_batch
 from .schedule import Scheduled
+from .sensors import Measurement, Sensors
 from .studies import LogNormal, MonteCarloResult, Normal, Uncertainty, Uniform, monte_carlo
 from .switching import AbstractSwitching, BoundaryLayer, Tanh, UnitVector
 from .utils import astype
+from .valve import AbstractValve, FirstOrderValve, IdealValve, SecondOrderValve
 
 __all__ = [
     "__version__",
     "xla_flags",
     "capacity",
     "AbstractController",
+    "AbstractEstimator",
+    "ExactState",
+    "FilteredDifference",
+    "LevantDifferentiator",
+    "Measurement",
+    "Sensors",
     "AbstractSwitching",
+    "AbstractValve",
+    "FirstOrderValve",
+    "Friction",
+    "IdealValve",
+    "SecondOrderValve",
     "BoundaryLayer",
     "ControlInfo",
     "ControllerState",

@@ -20,7 +20,9 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from . import _checks
+from .friction import Friction
 from .utils import as_float
+from .valve import AbstractValve, IdealValve
 
 # name: (unit, lower bound, lower bound open?, upper bound)
 ACTUATOR_SYMBOLS = {
@@ -68,6 +70,10 @@ class Actuators(eqx.Module):
         rho: oil density, kg/m^3 (> 0).
         Ps: supply pressure, Pa (> 0; return at 0).
         Kv: spool displacement per volt, m/V (> 0).
+        valve: the spool's dynamics (`jaxhydro.valve`): `IdealValve()` (the default, the
+            paper's static valve), `FirstOrderValve(omega_v)` or `SecondOrderValve(omega_v,
+            zeta_v)`; the flow law takes its opening where the paper has U.
+        friction: a `Friction` torque on the motor shafts, or None (the default: none).
 
     Raises:
         ValueError: a shape other than the others', or a value outside its range
@@ -88,6 +94,8 @@ class Actuators(eqx.Module):
     rho: Float[Array, " n"] = eqx.field(converter=as_float)
     Ps: Float[Array, " n"] = eqx.field(converter=as_float)
     Kv: Float[Array, " n"] = eqx.field(converter=as_float)
+    valve: AbstractValve = eqx.field(default_factory=IdealValve)
+    friction: Friction | None = None
 
     def __check_init__(self):
         shape = self.Jm.shape
@@ -95,13 +103,22 @@ class Actuators(eqx.Module):
             value = getattr(self, name)
             _checks.check_shape(name, value, shape)
             _checks.check_range(name, value, lo=lo, lo_open=lo_open, hi=hi, unit=unit)
+        if not isinstance(self.valve, AbstractValve):
+            raise TypeError(f"valve must be a jaxhydro valve model (e.g. jaxhydro.FirstOrderValve), got {self.valve!r}")
+        if self.friction is not None and not isinstance(self.friction, Friction):
+            raise TypeError(f"friction must be a jaxhydro.Friction or None, got {self.friction!r}")
+        if len(shape) == 1:
+            self.valve.check_joints(shape[0])
 
     @classmethod
-    def uniform(cls, n_joints: int, **symbols) -> Actuators:
+    def uniform(cls, n_joints: int, valve: AbstractValve | None = None, friction: Friction | None = None,
+                **symbols) -> Actuators:  # fmt: skip
         """N actuators from a few symbols, the others at docs/model.md's defaults.
 
         Arguments:
             n_joints: N.
+            valve: the valve model (default `IdealValve()`).
+            friction: the shaft friction (default None: none).
             **symbols: any field by name (`beta_e=0.8e9`, `Ps=21e6`, ...), each a scalar
                 (every joint) or an (N,) array (one value per joint).
 
@@ -125,7 +142,7 @@ class Actuators(eqx.Module):
                     f"{name} must be a scalar or have shape ({n_joints},), got {v.shape}"
                 )
             values[name] = jnp.broadcast_to(v, (n_joints,))
-        return cls(**values)
+        return cls(**values, valve=IdealValve() if valve is None else valve, friction=friction)
 
     # --- coefficients of the third-order form (4)-(10), docs/model.md 2 -------------
     @property
@@ -206,7 +223,8 @@ class Actuators(eqx.Module):
         return self.hydraulic_stiffness * self.Dm * self.flow_gain_nominal * self.Kv / self.Jm
 
     def shaft_torque(self, thm, thm_d, thm_dd, torque) -> Float[Array, " n"]:
-        """The motor equation's torque Dm P_L = Jm thm'' + Bm thm' + G thm + G Gn thm^3 + n_g T.
+        """The motor equation's torque Dm P_L = Jm thm'' + Bm thm' + G thm + G Gn thm^3 + n_g T
+        (+ F(thm') with friction).
 
         Arguments:
             thm: (N,) motor angles, rad.
@@ -218,7 +236,24 @@ class Actuators(eqx.Module):
             (N,) N m at the motor shaft.
         """
         spring = self.G * thm + self.G * self.Gn * thm**3
-        return self.Jm * thm_dd + self.Bm * thm_d + spring + self.n_g * torque
+        out = self.Jm * thm_dd + self.Bm * thm_d + spring + self.n_g * torque
+        return out if self.friction is None else out + self.friction.torque(thm_d)
+
+    def friction_rate_terms(self, thm_d, thm_dd) -> Float[Array, " n"]:
+        """What friction adds to Jm thm''' in the third-order form: -(4 beta_e/Vt) Kt F - F' thm''
+        (`jaxhydro.friction`); 0 without friction.
+
+        Arguments:
+            thm_d: (N,) motor speeds, rad/s.
+            thm_dd: (N,) motor accelerations, rad/s^2.
+
+        Returns:
+            (N,) N m/s.
+        """
+        if self.friction is None:
+            return jnp.zeros_like(thm_d)
+        torque, rate = self.friction.torque_and_rate(thm_d, thm_dd)
+        return -self.hydraulic_stiffness * self.Kt * torque - rate
 
     def load_pressure(self, thm, thm_d, thm_dd, torque) -> Float[Array, " n"]:
         """The load pressure P_L recovered from the motor state and the link torque T.

@@ -28,7 +28,10 @@ from . import _checks
 from . import arm as arm_lib
 from .actuator import ACTUATOR_SYMBOLS, Actuators
 from .arm import GRAVITY, Arm, anthropomorphic_arm
+from .friction import Friction
+from .sensors import Sensors
 from .utils import as_float, is_host_value
+from .valve import AbstractValve, IdealValve
 
 
 def spd_solve(a: Float[Array, "n n"], b: Float[Array, "n ..."]) -> Float[Array, "n ..."]:
@@ -135,6 +138,31 @@ class AbstractPlant(eqx.Module):
     def input_limit(self) -> Float[Array, ""]:
         """U_max (V); inf when the limit is switched off."""
 
+    @property
+    def valve(self) -> AbstractValve:
+        """The valve model whose spool the rollout integrates with the plant (`jaxhydro.valve`);
+        `IdealValve()` unless the plant has one of its own."""
+        return IdealValve()
+
+    @property
+    def sensors(self) -> Sensors | None:
+        """The rig's encoders and pressure transducers (`jaxhydro.Sensors`), or None: the
+        controller's estimator sees the true values."""
+        return None
+
+    def opening_rhs(self, x: Float[Array, " 3n"], u_v: Float[Array, " n"]) -> Float[Array, " 3n"]:
+        """The state's rate at the valve opening u_v (V of command; no limit applied: the
+        spool's own states bound it). The rollout calls it where the valve has dynamics.
+
+        Arguments:
+            x: (3N,) state.
+            u_v: (N,) spool openings, V.
+
+        Returns:
+            (3N,) Xdot.
+        """
+        return self.rhs(x, u_v)
+
 
 class Plant(AbstractPlant):
     """The integrated electrohydraulic manipulator (16): an arm on one actuator per joint.
@@ -148,6 +176,8 @@ class Plant(AbstractPlant):
         actuators: one per joint (`Actuators` of N entries).
         gravity: (3,) world gravity vector, m/s^2.
         u_max: valve input limit, V, in (0, inf] (inf switches it off).
+        sensors: the encoders and pressure transducers the controller's estimator reads
+            (`jaxhydro.Sensors`), or None (the default: the true values).
 
     Raises:
         ValueError: actuators that do not match the arm's joints, a non-finite gravity, or
@@ -158,6 +188,7 @@ class Plant(AbstractPlant):
     actuators: Actuators
     gravity: Float[Array, " 3"] = eqx.field(converter=as_float)
     u_max: Float[Array, ""] = eqx.field(converter=as_float)
+    sensors: Sensors | None = None
 
     def __check_init__(self):
         n = self.arm.n_joints
@@ -171,6 +202,12 @@ class Plant(AbstractPlant):
             _checks.check_shape("u_max", self.u_max, ())
             if not float(self.u_max) > 0:  # inf is allowed: no limit
                 raise ValueError(f"u_max must be in (0, inf] V, got {self.u_max}")
+        if self.sensors is not None:
+            if not isinstance(self.sensors, Sensors):
+                raise TypeError(f"sensors must be a jaxhydro.Sensors or None, got {self.sensors!r}")
+            for name in ("angle_resolution", "angle_noise", "pressure_noise"):
+                if np.shape(getattr(self.sensors, name)) not in ((), (n,)):
+                    raise ValueError(f"sensors.{name} must be a scalar or have shape ({n},)")
 
     @property
     def n_joints(self) -> int:
@@ -191,6 +228,11 @@ class Plant(AbstractPlant):
     def input_limit(self):
         """U_max, V."""
         return self.u_max
+
+    @property
+    def valve(self):
+        """The actuators' valve model (`Actuators.valve`)."""
+        return self.actuators.valve
 
     def with_payload(self, payload) -> Plant:
         """The same plant with another payload at the tool.
@@ -234,6 +276,8 @@ class Plant(AbstractPlant):
         j_tot = jnp.diag(act.Jm) + ng[:, None] * m * ng[None, :]
         linear = jnp.sum(act.a * jnp.stack([thm, thm_d, thm_dd], axis=-1), axis=-1)
         drift = act.Jm * (linear + act.f * torque + act.nu(thm, thm_d)) - ng * h
+        if act.friction is not None:
+            drift = drift + act.friction_rate_terms(thm_d, thm_dd)
         p_load = act.load_pressure(thm, thm_d, thm_dd, torque)
         return j_tot, drift, p_load
 
@@ -242,20 +286,24 @@ class Plant(AbstractPlant):
 
         Arguments:
             x: (3N,) state.
-            u: (N,) commanded valve inputs, V (the limit is applied here).
+            u: (N,) valve inputs (the spool's opening), V, applied as they are.
 
         Returns:
             (N,) rad/s^3.
         """
         j_tot, drift, p_load = self._input_row_terms(x)
-        u = saturate(u, self.u_max)
         return spd_solve(j_tot, drift + self.actuators.Jm * self.actuators.input_gain(p_load, u) * u)
 
     def rhs(self, x, u):
-        """Xdot of (16): the motor speeds, accelerations and jerks per joint (as `AbstractPlant.rhs`)."""
-        _checks.check_shape("u", u, (self.n_joints,))
+        """Xdot of (16) with the spool at the command, the valve limit applied (as `AbstractPlant.rhs`):
+        the motor speeds, accelerations and jerks per joint."""
+        return self.opening_rhs(x, saturate(u, self.u_max))
+
+    def opening_rhs(self, x, u_v):
+        """Xdot of (16) at the spool opening u_v, no limit applied (as `AbstractPlant.opening_rhs`)."""
+        _checks.check_shape("u", u_v, (self.n_joints,))
         _, thm_d, thm_dd = self.split(x)
-        jerk = self.motor_jerk(x, u)
+        jerk = self.motor_jerk(x, u_v)
         return jnp.stack([thm_d, thm_dd, jerk], axis=-1).reshape(-1)
 
     def drift_and_input_matrix(self, x, u):
@@ -361,13 +409,18 @@ class LinearPlant(AbstractPlant):
 ARM_SYMBOLS = ("d1", "Izz1", "m2", "l2", "lc2", "m3", "l3", "lc3")
 
 
-def default_plant(payload=0.0, **overrides) -> Plant:
+def default_plant(payload=0.0, *, valve: AbstractValve | None = None, friction: Friction | None = None,
+                  sensors: Sensors | None = None, **overrides) -> Plant:  # fmt: skip
     """The default 3-DOF hydraulic arm of docs/model.md 1-2.
 
-    Example: ``default_plant(payload=10.0, beta_e=0.8e9, m2=14.0)``.
+    Example: ``default_plant(payload=10.0, beta_e=0.8e9, m2=14.0)``, or with a real valve
+    ``default_plant(10.0, valve=jaxhydro.SecondOrderValve(2 * jnp.pi * 80, 0.7))``.
 
     Arguments:
         payload: point mass at the tool, kg (>= 0).
+        valve: the actuators' valve model (default `IdealValve()`, the paper's).
+        friction: the motor shafts' `Friction` (default None: none).
+        sensors: the rig's `Sensors` (default None: the controller's estimator sees the truth).
         **overrides: any docs/model.md symbol by name: the arm's (d1, Izz1, m2, l2, lc2,
             m3, l3, lc3; m, kg, kg m^2), the actuators' (beta_e, Vt, Dm, Jm, Bm, Kt, G, Gn,
             n_g, Cd, w, rho, Ps, Kv; a scalar applies to every joint, a (3,) array gives
@@ -395,9 +448,10 @@ def default_plant(payload=0.0, **overrides) -> Plant:
     arm = anthropomorphic_arm(payload=payload, **arm_kw)
     return Plant(
         arm=arm,
-        actuators=Actuators.uniform(arm.n_joints, **act_kw),
+        actuators=Actuators.uniform(arm.n_joints, valve=valve, friction=friction, **act_kw),
         gravity=(np if is_host_value(g) else jnp).stack([0.0, 0.0, -as_float(g)]),
         u_max=u_max,
+        sensors=sensors,
     )
 
 

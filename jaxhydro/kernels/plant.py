@@ -114,6 +114,8 @@ class JointCoefficients:
     valve: object
     ps: object
     pressure: tuple
+    friction: object = None  # the joint's `jaxhydro.Friction` of scalars, or None
+    kkt: object = None  # 4 beta_e Kt / Vt, which friction's torque enters the jerk row with
 
     @classmethod
     def all(cls, act) -> tuple:
@@ -121,12 +123,14 @@ class JointCoefficients:
         k, a, f = act.hydraulic_stiffness, act.a, act.f
         valve = act.Jm * act.input_gain_nominal / jnp.sqrt(act.Ps)  # Jm b per sqrt(pressure drop)
         inv_dm, ggn = 1.0 / act.Dm, act.G * act.Gn
+        friction = lambda i: None if act.friction is None else dict(friction=act.friction.joint(i), kkt=k[i] * act.Kt[i])
         return tuple(
             cls(
                 jm=act.Jm[i], ng=act.n_g[i], ja=tuple(act.Jm[i] * a[i, j] for j in range(3)), jf=act.Jm[i] * f[i],
                 jnu3=-ggn[i] * k[i] * act.Kt[i], jnu2=-3 * ggn[i], valve=valve[i], ps=act.Ps[i],
                 pressure=(act.Jm[i] * inv_dm[i], act.Bm[i] * inv_dm[i], act.G[i] * inv_dm[i], ggn[i] * inv_dm[i],
-                          act.n_g[i] * inv_dm[i]),
+                          act.n_g[i] * inv_dm[i], inv_dm[i]),
+                **(friction(i) or {}),
             )  # fmt: skip
             for i in range(act.Jm.shape[0])
         )
@@ -168,12 +172,20 @@ class PlantKernel:
         """The state tuple (or Xdot's) from its three components per joint: `split`'s inverse."""
         return tuple(a for joint in zip(thm, thm_d, thm_dd) for a in joint)
 
+    def name_jerks(self, k, name):
+        """Xdot's tuple with `name` applied to each motor jerk (what a rematerialised RK4
+        step keeps, `rollout.fast`)."""
+        rate, accel, jerk = self.split(k)
+        return self.join(rate, accel, tuple(name(a) for a in jerk))
+
     def load_pressure(self, thm, thm_d, thm_dd, torque):
-        """P_L per joint (Pa) from the motor state and the link torque (docs/model.md 2)."""
+        """P_L per joint (Pa) from the motor state and the link torque (docs/model.md 2; with
+        friction, `jaxhydro.friction`)."""
         out = []
         for c, a, ad, add, t in zip(self.joints, thm, thm_d, thm_dd, torque):
-            pdd, pd, p1, p3, pt = c.pressure
-            out.append(pdd * add + pd * ad + p1 * a + p3 * a * a * a + pt * t)
+            pdd, pd, p1, p3, pt, inv_dm = c.pressure
+            p = pdd * add + pd * ad + p1 * a + p3 * a * a * a + pt * t
+            out.append(p if c.friction is None else p + inv_dm * c.friction.torque(ad))
         return tuple(out)
 
     def terms(self, x):
@@ -213,10 +225,14 @@ class PlantKernel:
         without the input."""
         thm, thm_d, thm_dd = self.split(x)
         torque, h, _, _ = terms
-        return [
-            c.ja[0] * a + c.ja[1] * ad + c.ja[2] * add + c.jf * t + a * a * (c.jnu3 * a + c.jnu2 * ad) - c.ng * hi
-            for c, a, ad, add, t, hi in zip(self.joints, thm, thm_d, thm_dd, torque, h)
-        ]
+        rows = []
+        for c, a, ad, add, t, hi in zip(self.joints, thm, thm_d, thm_dd, torque, h):
+            row = c.ja[0] * a + c.ja[1] * ad + c.ja[2] * add + c.jf * t + a * a * (c.jnu3 * a + c.jnu2 * ad) - c.ng * hi
+            if c.friction is not None:  # -(4 beta_e/Vt) Kt F - F' thm'' (`Actuators.friction_rate_terms`)
+                f, f_rate = c.friction.torque_and_rate(ad, add)
+                row = row - c.kkt * f - f_rate
+            rows.append(row)
+        return rows
 
     def _j_tot(self, m):
         """J_tot = Ng M Ng + diag(Jm) (tuples)."""
@@ -258,3 +274,70 @@ class PlantKernel:
     def rhs(self, x, u):
         """Xdot of (16) under the applied input u (already within the valve limit)."""
         return self.xdot(x, u, self.terms(x))
+
+
+@dataclasses.dataclass(frozen=True)
+class SpoolKernel:
+    """A `PlantKernel` whose state tuple carries the valves' spool states after the plant's:
+    y = (thm_1, thm_1', thm_1'', ..., z_1,1, ..., z_1,s, z_2,1, ...), s spool states per
+    joint (`jaxhydro.valve`). `xdot` takes the held command, drives the flow law with the
+    spools' openings and appends the spools' rates, so RK4 integrates both together. It
+    has `PlantKernel`'s interface where `rollout.fast` uses it."""
+
+    plant: PlantKernel
+    valves: tuple  # each joint's valve model, scalar parameters
+
+    @classmethod
+    def build(cls, plant, spec: karm.ArmSpec | None = None) -> PlantKernel | SpoolKernel:
+        """The kernel of `plant`: a `PlantKernel`, wrapped where its valve has states."""
+        kern = PlantKernel.build(plant, spec)
+        valve, n = plant.actuators.valve, plant.n_joints
+        return kern if valve.n_states == 0 else cls(kern, tuple(valve.joint(i, n) for i in range(n)))
+
+    @property
+    def n_joints(self):
+        return self.plant.n_joints
+
+    @property
+    def joints(self):
+        return self.plant.joints
+
+    @property
+    def u_max(self):
+        return self.plant.u_max
+
+    @property
+    def n_plant(self):
+        """3N, the plant's entries of the state tuple."""
+        return 3 * self.n_joints
+
+    def split(self, y):
+        return self.plant.split(y[: self.n_plant])
+
+    def terms(self, y):
+        return self.plant.terms(y[: self.n_plant])
+
+    def load_pressure(self, *args):
+        return self.plant.load_pressure(*args)
+
+    def spools(self, y):
+        """Each joint's spool states (a tuple of `n_states` per joint)."""
+        s = self.valves[0].n_states
+        return [y[self.n_plant + i * s : self.n_plant + (i + 1) * s] for i in range(self.n_joints)]
+
+    def initial_spools(self, like):
+        """The spools at rest, u_v(0) = u_v'(0) = 0: the tail of the state tuple."""
+        return tuple(jnp.zeros_like(like) for _ in range(self.valves[0].n_states * self.n_joints))
+
+    def xdot(self, y, u, terms):
+        """The plant's and the spools' rates under the held (saturated) command u."""
+        spools = self.spools(y)
+        openings = [v.opening(z, ui) for v, z, ui in zip(self.valves, spools, u)]
+        rates = (a for v, z, ui in zip(self.valves, spools, u) for a in v.rate(z, ui))
+        return (*self.plant.xdot(y[: self.n_plant], openings, terms), *rates)
+
+    def name_jerks(self, k, name):
+        """`PlantKernel.name_jerks`, and `name` on the spools' rates too (they are what the
+        recomputed step needs of a stage besides its jerks)."""
+        n = self.n_plant
+        return (*self.plant.name_jerks(k[:n], name), *(name(a) for a in k[n:]))

@@ -51,7 +51,9 @@ from ..kernels.arm import ArmSpec
 from ..kernels.plant import kernel_spec_and_reason
 from ..plant import AbstractPlant, Plant
 from ..utils import compile_concurrently, gc_paused, staging
+from ..valve import substeps_for
 from .fast import simulate_fast
+from .feedback import Feedback
 from .reference import RK4, simulate_reference
 from .results import SimResult, Status, Summary
 
@@ -90,14 +92,18 @@ def _seconds(name, v) -> float:
     return float(arr)
 
 
-def _check_config(t_final, dt, substeps, mode, save_every, max_error, delay=0):
+def _check_config(t_final, dt, substeps, mode, save_every, max_error, delay=0, valve=None):
+    """Check the settings; returns (n_steps, t_final, dt, substeps), substeps=None resolved
+    to those that resolve the valve (`valve.substeps_for`)."""
     t_final, dt = _seconds("t_final", t_final), _seconds("dt", dt)
     if t_final < dt:
         raise ValueError(f"t_final ({t_final} s) must be at least dt ({dt} s)")
     n_steps = int(round(t_final / dt))
     if abs(n_steps * dt - t_final) > 1e-9 * max(1.0, t_final):
         raise ValueError(f"t_final ({t_final} s) must be a whole number of control periods dt ({dt} s)")
-    if not isinstance(substeps, (int, np.integer)) or substeps < 1:
+    if substeps is None:
+        substeps = 1 if valve is None else substeps_for(valve, dt)
+    if not isinstance(substeps, (int, np.integer)) or isinstance(substeps, bool) or substeps < 1:
         raise ValueError(f"substeps must be an integer >= 1, got {substeps!r}")
     if mode not in ("sampled", "continuous"):
         raise ValueError(f"mode must be 'sampled' or 'continuous', got {mode!r}")
@@ -111,7 +117,9 @@ def _check_config(t_final, dt, substeps, mode, save_every, max_error, delay=0):
         raise ValueError(f"delay must be a whole number of control periods >= 0, got {delay!r}")
     if delay and mode != "sampled":
         raise ValueError(f"delay={delay} needs mode='sampled' (a delay is counted in control periods)")
-    return n_steps, t_final, dt
+    if valve is not None and valve.n_states and mode != "sampled":
+        raise ValueError(f"mode={mode!r}: a valve with dynamics ({type(valve).__name__}) needs mode='sampled'")
+    return n_steps, t_final, dt, int(substeps)
 
 
 def _check_arguments(plant, controller, reference):
@@ -151,7 +159,7 @@ def simulate(
     t_final: float = 3.0,
     dt: float = 1e-3,
     *,
-    substeps: int = 1,
+    substeps: int | None = None,
     mode: str = "sampled",
     x0=None,
     save_every: int = 1,
@@ -164,6 +172,8 @@ def simulate(
     kernel: str = "auto",
     check_capacity: bool = True,
     delay: int = 0,
+    estimator=None,
+    key=None,
 ) -> SimResult:
     """Run the closed loop from t = 0 to t_final.
 
@@ -176,7 +186,10 @@ def simulate(
         reference: the reference motion (e.g. `CycloidalReference`).
         t_final: horizon, s.
         dt: control period, s (the controller runs every dt; zero-order hold).
-        substeps: RK4 steps per control period (sampled mode).
+        substeps: RK4 steps per control period (sampled mode). Default: 1 for the paper's
+            static valve; for a valve with dynamics enough that the step resolves the spool
+            (omega_v * dt / substeps <= 0.125, `jaxhydro.valve.substeps_for`), where the
+            result is converged to about 0.1 %.
         mode: "sampled" (the loop a real controller runs) or "continuous" (the law
             evaluated continuously, an adaptive diffrax solver; to check the sampled loop).
         x0: initial motor state (3N,), default the reference's Xd(0).
@@ -197,6 +210,11 @@ def simulate(
         delay: whole control periods between a measurement and its command (sampled mode):
             the command applied over [t_k, t_k+1) is the one computed from the state at
             t_(k - delay), zero before; the controller's own state advances every period.
+        estimator: what the controller sees (sampled mode): an `AbstractEstimator` that
+            reconstructs the motor state from the plant's `sensors` (`FilteredDifference`,
+            `LevantDifferentiator`, ...); None: the exact state (`ExactState`).
+        key: a `jax.random` key for the sensors' noise (sample k's from fold_in(key, k));
+            None: `jax.random.key(0)`. The same key gives the same run.
 
     Returns:
         A `SimResult`: saved samples (t, q, q_ref, u, sigma, load_pressure), `status`,
@@ -211,7 +229,16 @@ def simulate(
         solver=solver, rtol=rtol, atol=atol, max_error=max_error, checkpoint=checkpoint,
         max_solver_steps=max_solver_steps, kernel=kernel, check_capacity=check_capacity, delay=delay,
     )  # fmt: skip
-    return run_prepared(plant, controller, reference, x0, max_error, cfg, spec)
+    feedback = _feedback(plant, estimator, key, cfg)
+    return run_prepared(plant, controller, reference, x0, max_error, cfg, spec, feedback)
+
+
+def _feedback(plant, estimator, key, cfg) -> Feedback | None:
+    """The loop's `Feedback` (None for the exact state), refused outside the sampled mode."""
+    feedback = Feedback.of(plant, estimator, key)
+    if feedback is not None and cfg.mode != "sampled":
+        raise ValueError("sensors and estimators need mode='sampled' (they act at the control samples)")
+    return feedback
 
 
 def compile_ahead(runs, workers: int | None = None) -> None:
@@ -230,14 +257,16 @@ def compile_ahead(runs, workers: int | None = None) -> None:
         for plant, controller, reference, kw in runs:
             call = inspect.signature(simulate).bind(plant, controller, reference, **kw)
             call.apply_defaults()  # simulate's defaults, as the call that follows takes them
+            estimator, key = call.arguments.pop("estimator"), call.arguments.pop("key")
             cfg, spec, x0, max_error = _prepare(*call.args, **call.kwargs)
+            feedback = _feedback(plant, estimator, key, cfg)
             program = simulate_fast if spec is not None and cfg.mode == "sampled" else simulate_reference
-            yield program.lower(plant, controller, reference, x0, max_error, cfg, spec)
+            yield program.lower(plant, controller, reference, x0, max_error, feedback, cfg, spec)
 
     compile_concurrently(lowered(), workers)
 
 
-def run_prepared(plant, controller, reference, x0, max_error, cfg, spec):
+def run_prepared(plant, controller, reference, x0, max_error, cfg, spec, feedback=None):
     """The rollout of settings checked by `_prepare`: the fast loop where the kernel applies
     (spec) in sampled mode; else the reference loop, or the continuous loop (on the kernel's
     right-hand side where spec is given).
@@ -253,16 +282,17 @@ def run_prepared(plant, controller, reference, x0, max_error, cfg, spec):
     if traced and staging():
         program = unwrap_jit(program)
     with gc_paused():
-        return program(plant, controller, reference, x0, max_error, cfg, spec)
+        return program(plant, controller, reference, x0, max_error, feedback, cfg, spec)
 
 
-def _prepare(plant, controller, reference, t_final, dt, *, substeps=1, mode="sampled", x0=None, save_every=1,
+def _prepare(plant, controller, reference, t_final, dt, *, substeps=None, mode="sampled", x0=None, save_every=1,
              solver=None, rtol=1e-9, atol=1e-9, max_error=float(np.pi), checkpoint=False,
              max_solver_steps=1_000_000, kernel="auto", spec=None, check_capacity=False, delay=0):  # fmt: skip
     """Check every setting (before anything is traced); return (cfg, spec or None, x0, max_error).
     With `check_capacity`, also the reference against the actuators (`capacity.check`)."""
     _check_arguments(plant, controller, reference)
-    n_steps, t_final, dt = _check_config(t_final, dt, substeps, mode, save_every, max_error, delay)
+    n_steps, t_final, dt, substeps = _check_config(t_final, dt, substeps, mode, save_every, max_error, delay,
+                                                   plant.valve if isinstance(plant, AbstractPlant) else None)  # fmt: skip
     if kernel not in KERNELS:
         raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
     n = plant.n_joints
@@ -313,7 +343,8 @@ def simulate_batch(plants: Plant, controller, reference, t_final: float = 3.0, d
         mesh: a `jax.sharding.Mesh` with axis 'batch' (default: a 1-D mesh over
             `jax.devices()`); the batch is padded to a multiple of its device count.
         **kw: other keyword arguments of `simulate`; `check_capacity` (default True) warns
-            where some plants need more load pressure than their supply, instead of refusing.
+            where some plants need more load pressure than their supply, instead of refusing;
+            with `key`, sample i's sensor noise comes from fold_in(key, i).
 
     Returns:
         What ``jax.vmap(lambda p: simulate(p, ...))(plants)`` returns: a `SimResult` with a
@@ -330,20 +361,27 @@ def simulate_batch(plants: Plant, controller, reference, t_final: float = 3.0, d
             raise ValueError("simulate_batch: joint_axis and joint_rotation must be the same for every sample")
     first = jax.tree_util.tree_map(lambda a: a[0], plants)
     check_capacity = kw.pop("check_capacity", True)
+    estimator, key = kw.pop("estimator", None), kw.pop("key", None)
     cfg, spec, x0, max_error = _prepare(first, controller, reference, t_final, dt, **kw)
+    feedback = _feedback(first, estimator, key, cfg)
     if check_capacity:  # a batch is a study: samples beyond their actuators are reported, not refused
         capacity.warn_batch(plants, reference, cfg.n_steps * cfg.dt)
     if spec is not None:  # structural zeros: those of every sample
         spec = ArmSpec.from_arm(plants.arm, plants.gravity, batched=True)
     mesh = mesh or Mesh(np.array(jax.devices()), ("batch",))
     pad = (-b) % mesh.devices.size
+    keys = None if feedback is None else jax.vmap(lambda i: jax.random.fold_in(feedback.key, i))(jnp.arange(b + pad))
     if pad:
         plants = jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, 0)]), plants)
     plants = jax.device_put(plants, NamedSharding(mesh, PartitionSpec("batch")))
-    out = _batched_rollout(plants, controller, reference, x0, max_error, cfg, spec)
+    out = _batched_rollout(plants, controller, reference, x0, max_error, cfg, spec, feedback, keys)
     return jax.tree_util.tree_map(lambda a: a[:b], out) if pad else out
 
 
 @eqx.filter_jit
-def _batched_rollout(plants, controller, reference, x0, max_error, cfg, spec):
-    return jax.vmap(lambda p: run_prepared(p, controller, reference, x0, max_error, cfg, spec))(plants)
+def _batched_rollout(plants, controller, reference, x0, max_error, cfg, spec, feedback, keys):
+    def one(p, key):
+        f = None if feedback is None else eqx.tree_at(lambda f: f.key, feedback, key)
+        return run_prepared(p, controller, reference, x0, max_error, cfg, spec, f)
+
+    return jax.vmap(one)(plants, keys)

@@ -30,10 +30,11 @@ from jax.ad_checkpoint import checkpoint_name
 from jax.custom_batching import custom_vmap
 from jax.extend.core import jaxpr_as_fun
 
-from ..kernels.plant import PlantKernel
+from ..kernels.plant import PlantKernel, SpoolKernel
 from ..kernels.scalar import materialize, materialize_in_gradient
 from ..plant import saturate
 from ..utils import batched_like, where
+from . import feedback as fb
 from .results import Acc, SimResult, Status, bookkeep, sample_check
 
 _map = jax.tree_util.tree_map
@@ -50,7 +51,7 @@ _JERK, _LOAD_PRESSURE = "rk4_stage_jerk", "rk4_load_pressure"  # `checkpoint_nam
 _STEP_SAVES = jax.checkpoint_policies.save_only_these_names(_JERK, _LOAD_PRESSURE)
 
 
-def rk4_period(kern: PlantKernel, x, u, h, first_terms=None):
+def rk4_period(kern: PlantKernel | SpoolKernel, x, u, h, first_terms=None):
     """One classic RK4 step of length h under the held input u: (x after h, P_L at x).
 
     Given `first_terms` (= kern.terms(x), computed for the sample's checks anyway) the
@@ -90,8 +91,7 @@ def rk4_period(kern: PlantKernel, x, u, h, first_terms=None):
 
     def stage(i, carry):  # k = (thm', thm'', jerk) per joint (`PlantKernel.xdot`); jerks kept
         k, total, p_l = remat(i, carry)
-        rate, accel, jerk = kern.split(k)
-        return kern.join(rate, accel, tuple(checkpoint_name(a, _JERK) for a in jerk)), total, p_l
+        return kern.name_jerks(k, lambda a: checkpoint_name(a, _JERK)), total, p_l
 
     if peeled:
         k1 = kern.xdot(x, u, first_terms)
@@ -152,8 +152,9 @@ def _run(step, carry, k_start, count: int, checkpoint: bool):
 
 
 @eqx.filter_jit
-def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> SimResult:
-    """The sampled rollout of `jaxhydro.simulate` on the kernel (`spec`: the arm's `ArmSpec`).
+def simulate_fast(plant, controller, reference, x0, max_error, feedback, cfg, spec) -> SimResult:
+    """The sampled rollout of `jaxhydro.simulate` on the kernel (`spec`: the arm's `ArmSpec`;
+    `feedback`: the loop's `rollout.feedback.Feedback`, or None).
 
     Two forms of one loop (`rk4_period`): run, the first RK4 stage peeled off the stage
     loop to reuse the arm's terms of the sample's checks (the faster machine code);
@@ -162,13 +163,13 @@ def simulate_fast(plant, controller, reference, x0, max_error, cfg, spec) -> Sim
     for XLA to compile in each of the gradient's copies of the step. The two agree to
     rounding (tested). The scans' carries start batched (`utils.batched_like`), so the
     custom rule adds nothing to the trace."""
-    return _dispatch(plant, controller, reference, x0, max_error, cfg=cfg, spec=spec)
+    return _dispatch(plant, controller, reference, x0, max_error, feedback, cfg=cfg, spec=spec)
 
 
 @eqx.filter_custom_jvp
-def _dispatch(plant, controller, reference, x0, max_error, *, cfg, spec):
+def _dispatch(plant, controller, reference, x0, max_error, feedback, *, cfg, spec):
     run = lambda *args: _rollout(*args, cfg=cfg, spec=spec, one_loop=False)
-    return _in_tiles(run, (plant, controller, reference, x0, max_error))
+    return _in_tiles(run, (plant, controller, reference, x0, max_error, feedback))
 
 
 TILE_PER_DEVICE = 2048  # samples per device beyond which a vmapped rollout runs in tiles
@@ -228,10 +229,10 @@ def _batched_tangents(primals, tangents):
     return _map(scale, tangents)
 
 
-def _rollout(plant, controller, reference, x0, max_error, *, cfg, spec, one_loop) -> SimResult:
+def _rollout(plant, controller, reference, x0, max_error, feedback, *, cfg, spec, one_loop) -> SimResult:
     """`simulate_fast` in one form: the RK4 stages in one loop (`one_loop`) or the first peeled."""
     dtype = x0.dtype
-    kern = PlantKernel.build(plant, spec)
+    kern = SpoolKernel.build(plant, spec)  # the state tuple: the plant's 3N, then any spool states
     n = kern.n_joints
     dt = jnp.asarray(cfg.dt, dtype)
     h = dt / cfg.substeps
@@ -248,23 +249,26 @@ def _rollout(plant, controller, reference, x0, max_error, *, cfg, spec, one_loop
         and nothing is counted."""
         k = k if valid is True else jnp.minimum(k, cfg.n_steps)
         t = k * dt
-        cstate, pending = cstate if cfg.delay else (cstate, None)
-        u_cmd, info, cstate_new = controller.step_desired(cstate, t, jnp.stack(x), xd_tab[k], jd_tab[k])
-        u_cmd = tuple(u_cmd[i] for i in range(n))
-        if cfg.delay:  # the command of `delay` periods ago is applied; this one waits its turn
-            u_cmd, pending = pending[0], pending[1:] + (u_cmd,)
-            cstate_new = (cstate_new, pending)
-        u = tuple(saturate(v, u_max) for v in u_cmd)
-        if advance and one_loop:  # P_L from the period's first RK4 stage
-            x_next, p_l = period(x, u)
-        else:
-            # P_L computed once (`materialize`): it feeds the checks, the statistics, the record
-            # and the first RK4 stage, and XLA fused its chain (the arm's torque) into each of
-            # them
+        cstate, est, pending = cstate
+        q = tuple(g * a for g, a in zip(ng, kern.split(x)[0]))
+        peeled = not (advance and one_loop)  # else P_L from the period's first RK4 stage
+        if peeled or feedback is not None:
+            # P_L computed once (`materialize`): it feeds the sensors, the checks, the
+            # statistics, the record and the first RK4 stage, and XLA fused its chain (the
+            # arm's torque) into each of them
             *arm_terms, p_l = kern.terms(x)
             p_l = materialize(p_l)
+        x_seen, est = fb.seen_state(feedback, plant, est, k, jnp.stack(x[: 3 * n]), jnp.stack(q),
+                                    jnp.stack(p_l) if feedback is not None else None, dt, jnp.stack(ng))  # fmt: skip
+        u_cmd, info, cstate_new = controller.step_desired(cstate, t, x_seen, xd_tab[k], jd_tab[k])
+        u_cmd, pending = fb.delayed(pending, tuple(u_cmd[i] for i in range(n)))
+        cstate_new = (cstate_new, est, pending)
+        u = tuple(saturate(v, u_max) for v in u_cmd)
+        if not peeled:
+            x_next, p_l_first = period(x, u)
+            p_l = p_l_first if feedback is None else p_l
+        else:
             x_next = period(x, u, (*arm_terms, p_l))[0] if advance else None
-        q = tuple(g * a for g, a in zip(ng, kern.split(x)[0]))
         q_ref = tuple(qref_tab[k, i] for i in range(n))
         err = tuple(a - b for a, b in zip(q, q_ref))
         code = sample_check(x, err, p_l, p_supply, max_error)
@@ -272,7 +276,7 @@ def _rollout(plant, controller, reference, x0, max_error, *, cfg, spec, one_loop
         # statistic, not per statistic and joint
         alive, status, t_stop, acc = bookkeep(code, t, status, t_stop, acc, jnp.stack(err), jnp.stack(u_cmd),
                                               jnp.stack(p_l), u_max, valid)  # fmt: skip
-        record = (t, x, q, q_ref, u, info.sigma, p_l)
+        record = (t, x[: 3 * n], q, q_ref, u, info.sigma, p_l)
         return record, alive, x_next, cstate_new, status, t_stop, acc
 
     def period(x, u, terms=None):
@@ -306,12 +310,14 @@ def _rollout(plant, controller, reference, x0, max_error, *, cfg, spec, one_loop
     final_in_loop = (cfg.save_every - 1) * 100 <= cfg.n_steps
     n_blocks = cfg.n_steps // cfg.save_every + final_in_loop
     x = tuple(x0[i] for i in range(3 * n))
-    cstate = controller.init(jnp.zeros((), dtype), x0, reference)
-    if cfg.delay:  # the commands computed but not yet applied, oldest first: zero before the start
-        cstate = (cstate, tuple((jnp.zeros((), dtype),) * n for _ in range(cfg.delay)))
+    if isinstance(kern, SpoolKernel):  # the spools at rest and closed
+        x = x + kern.initial_spools(x0[0])
+    z = jnp.zeros((), dtype)
+    q0 = jnp.stack(ng) * x0[0::3]
+    p_l0 = jnp.stack(kern.terms(x)[3]) if feedback is not None else None
+    cstate = (controller.init(z, x0, reference), *fb.start(feedback, plant, x0, q0, p_l0, dt, jnp.stack(ng), cfg.delay, n, z))
     t_final = cfg.n_steps * dt
     carry = (x, cstate, jnp.asarray(Status.FINISHED), t_final, Acc.zeros(jnp.stack(kern.split(x)[0])))
-    z = jnp.zeros((), dtype)
     blank = (z, (z,) * (3 * n), (z,) * n, (z,) * n, (z,) * n, jnp.zeros(n, dtype), (z,) * n)  # a record
     carry = batched_like(carry + (blank,), (plant, controller, reference, x0))
     carry, records = jax.lax.scan(block, carry, jnp.arange(n_blocks) * cfg.save_every)

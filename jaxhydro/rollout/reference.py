@@ -18,6 +18,7 @@ import numpy as np
 
 from ..plant import saturate
 from ..utils import batched_like
+from . import feedback as fb
 from .results import Acc, SimResult, Status, bookkeep, sample_check
 
 
@@ -43,15 +44,23 @@ class RK4(diffrax.AbstractERK):
 
 
 @eqx.filter_jit
-def _plant_rhs_traced_once(plant, x, u):
-    """`plant.rhs` as a jitted function of its own: diffrax traces a vector field several
+def _plant_rhs_traced_once(plant, y, u):
+    """The rate of the integrated state under the held command u: `plant.rhs(x, u)`, or with a
+    valve that has dynamics (y = (x, spool states)) the plant at the spool's opening and the
+    spool's rate. Jitted as a function of its own: diffrax traces a vector field several
     times (shapes, the solver's state, its stages), and each call after the first finds
     this one traced (JAX's cache); XLA inlines the calls."""
-    return plant.rhs(x, u)
+    valve = plant.valve
+    if not valve.n_states:
+        return plant.rhs(y, u)
+    x, z = y
+    u = saturate(u, plant.input_limit)
+    return plant.opening_rhs(x, valve.opening(z, u)), valve.rate(z, u)
 
 
 def _integrate_period(plant, solver, x, u, t0, dt, substeps):
-    """x(t0 + dt) under the held input u: `substeps` fixed solver steps."""
+    """x(t0 + dt) under the held input u: `substeps` fixed solver steps (x: the plant's state,
+    or (state, spool states) where the valve has dynamics)."""
     term = diffrax.ODETerm(lambda t, y, args: _plant_rhs_traced_once(plant, y, args))
     h = dt / substeps
 
@@ -68,36 +77,44 @@ def _integrate_period(plant, solver, x, u, t0, dt, substeps):
 
 
 @eqx.filter_jit
-def simulate_reference(plant, controller, reference, x0, max_error, cfg, spec=None) -> SimResult:
-    """The rollout on arrays (`plant.rhs`, diffrax). In continuous mode with `spec` (the
-    arm's `ArmSpec`), the plant's right-hand side is the fast kernel's (the same values)."""
+def simulate_reference(plant, controller, reference, x0, max_error, feedback=None, cfg=None, spec=None) -> SimResult:
+    """The rollout on arrays (`plant.rhs`, diffrax; `feedback`: the loop's
+    `rollout.feedback.Feedback`, or None). In continuous mode with `spec` (the arm's
+    `ArmSpec`), the plant's right-hand side is the fast kernel's (the same values)."""
     if cfg.mode == "continuous":
         return _simulate_continuous(plant, controller, reference, x0, max_error, cfg, spec)
     dtype = x0.dtype
     dt = jnp.asarray(cfg.dt, dtype)
+    n_g = controller.n_g
 
-    def observe(t, x, cstate, status, t_stop, acc):
-        """The sample at time t: control, checks, statistics. Returns the sample's
-        record, whether the run is still alive, and the updated bookkeeping."""
-        cstate, pending = cstate if cfg.delay else (cstate, None)
-        u_cmd, info, cstate_new = controller.step(cstate, t, x, reference)
-        if cfg.delay:  # the command of `delay` periods ago is applied; this one waits its turn
-            u_cmd, pending = pending[0], jnp.concatenate([pending[1:], u_cmd[None]])
-            cstate_new = (cstate_new, pending)
-        u = saturate(u_cmd, plant.input_limit)
+    def observe(k, x, cstate, status, t_stop, acc):
+        """Sample k: control, checks, statistics. Returns the sample's record, whether the
+        run is still alive, and the updated bookkeeping."""
+        t = k * dt
+        cstate, est, pending = cstate
         q, q_ref, p_l = plant.joint_angles(x), reference(t)[0], plant.load_pressure(x)
+        x_seen, est = fb.seen_state(feedback, plant, est, k, x, q, p_l, dt, n_g)
+        u_cmd, info, cstate_new = controller.step(cstate, t, x_seen, reference)
+        if pending:  # the command of `delay` periods ago is applied; this one waits its turn
+            u_cmd, pending = fb.delayed(pending, tuple(u_cmd))
+            u_cmd = jnp.stack(u_cmd)
+        cstate_new = (cstate_new, est, pending)
+        u = saturate(u_cmd, plant.input_limit)
         code = sample_check(x, q - q_ref, p_l, plant.supply_pressure, max_error)
         alive, status, t_stop, acc = bookkeep(code, t, status, t_stop, acc, q - q_ref, u_cmd, p_l, plant.input_limit)
         return (t, x, q, q_ref, u, info.sigma, p_l), alive, cstate_new, status, t_stop, acc
 
+    spools = plant.valve.n_states > 0  # then the integrated state is (x, the spool states)
+    plant_state = (lambda y: y[0]) if spools else (lambda y: y)
+
     def sample(carry, k):
         """Sample k, then the plant over one period under the held input."""
-        x, cstate, status, t_stop, acc = carry
-        t = k * dt
-        record, alive, cstate_new, status, t_stop, acc = observe(t, x, cstate, status, t_stop, acc)
-        x_next = _integrate_period(plant, cfg.solver, x, record[4], t, dt, cfg.substeps)
+        y, cstate, status, t_stop, acc = carry
+        record, alive, cstate_new, status, t_stop, acc = observe(k, plant_state(y), cstate, status, t_stop, acc)
+        y_next = _integrate_period(plant, cfg.solver, y, record[4], k * dt, dt, cfg.substeps)
         keep = lambda new, old: jnp.where(alive, new, old)  # freeze a failed run
-        carry = (keep(x_next, x), jax.tree_util.tree_map(keep, cstate_new, cstate), status, t_stop, acc)
+        carry = (jax.tree_util.tree_map(keep, y_next, y), jax.tree_util.tree_map(keep, cstate_new, cstate),
+                 status, t_stop, acc)  # fmt: skip
         return carry, record
 
     if cfg.checkpoint:
@@ -107,17 +124,19 @@ def simulate_reference(plant, controller, reference, x0, max_error, cfg, spec=No
         carry, records = jax.lax.scan(sample, carry, k0 + jnp.arange(cfg.save_every))
         return carry, jax.tree_util.tree_map(lambda a: a[0], records)
 
-    cstate = controller.init(jnp.zeros((), dtype), x0, reference)
-    if cfg.delay:  # the commands computed but not yet applied, oldest first: zero before the start
-        cstate = (cstate, jnp.zeros((cfg.delay, plant.n_joints), dtype))
+    z = jnp.zeros((), dtype)
+    p_l0 = plant.load_pressure(x0) if feedback is not None else None
+    loop = fb.start(feedback, plant, x0, plant.joint_angles(x0), p_l0, dt, n_g, cfg.delay, plant.n_joints, z)
+    cstate = (controller.init(z, x0, reference), *loop)
     t_final = cfg.n_steps * dt
-    carry = (x0, cstate, jnp.asarray(Status.FINISHED), t_final, Acc.zeros(jnp.zeros(plant.n_joints, dtype)))
+    y0 = (x0, plant.valve.initial_state(jnp.zeros(plant.n_joints, dtype))) if spools else x0
+    carry = (y0, cstate, jnp.asarray(Status.FINISHED), t_final, Acc.zeros(jnp.zeros(plant.n_joints, dtype)))
     carry = batched_like(carry, (plant, controller, reference, x0))
     n_blocks = cfg.n_steps // cfg.save_every
     carry, records = jax.lax.scan(block, carry, jnp.arange(n_blocks) * cfg.save_every)
     # the final sample at t_final: the state reached and the control it would command
-    x, cstate, status, t_stop, acc = carry
-    final, _, _, status, t_stop, acc = observe(t_final, x, cstate, status, t_stop, acc)
+    y, cstate, status, t_stop, acc = carry
+    final, _, _, status, t_stop, acc = observe(cfg.n_steps, plant_state(y), cstate, status, t_stop, acc)
     ts, xs, qs, qrefs, us, sigmas, pls = (jnp.concatenate([a, b[None]]) for a, b in zip(records, final))
     return SimResult(
         t=ts, x=xs, q=qs, q_ref=qrefs, u=us, sigma=sigmas, load_pressure=pls,

@@ -9,7 +9,11 @@ pytrees: under `jax.vmap` over `values` they build a batch of plants.
   Kv; docs/model.md 2): (N,) per joint; a scalar value applies to every joint;
 * arm symbols (d1, Izz1, m2, l2, lc2, m3, l3, lc3; docs/model.md 1): scalars of
   the default anthropomorphic arm (`jaxhydro.anthropomorphic_arm`), rebuilt with
-  the new value so that coupled leaves follow (the rods' inertia m l^2 / 12).
+  the new value so that coupled leaves follow (the rods' inertia m l^2 / 12);
+* the real loop's (docs/model.md 9), (N,) per joint like the actuator symbols, on a
+  plant that has the part: the valve's (omega_v rad/s, zeta_v), the friction's
+  (coulomb, viscous, stribeck, stribeck_speed, speed_scale) and the sensors'
+  (angle_resolution, angle_noise rad, pressure_noise Pa).
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ import numpy as np
 from ..actuator import ACTUATOR_SYMBOLS
 from ..arm import Arm, anthropomorphic_arm
 from ..plant import ARM_SYMBOLS, Plant
+from ..sensors import SENSOR_FIELDS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,7 +41,8 @@ class Parameter:
         lo: the lower end of its physical range (None: unbounded).
         lo_open: whether `lo` itself is excluded.
         hi: the upper end (None: unbounded).
-        kind: "actuator" (per joint), "arm", "payload", "u_max" or "g".
+        kind: "actuator", "valve", "friction", "sensors" (each per joint), "arm", "payload",
+            "u_max" or "g".
     """
 
     name: str
@@ -44,12 +50,13 @@ class Parameter:
     lo: float | None
     lo_open: bool
     hi: float | None
-    kind: str  # "actuator" (per joint), "arm", "payload", "u_max", "g"
+    kind: str
 
     @property
     def per_joint(self) -> bool:
-        """Whether the parameter has one value per joint (the actuator symbols)."""
-        return self.kind == "actuator"
+        """Whether the parameter has one value per joint (the actuators', the valve's, the
+        friction's and the sensors')."""
+        return self.kind in PER_JOINT_KINDS
 
     def interval(self) -> str:
         """The physical range in interval notation, e.g. "(0, inf)"."""
@@ -83,6 +90,30 @@ PARAMETERS: dict[str, Parameter] = {
     **{k: Parameter(k, u, lo, lo_open, hi, "actuator") for k, (u, lo, lo_open, hi) in ACTUATOR_SYMBOLS.items()},
     "U_max": Parameter("U_max", "V", 0.0, True, None, "u_max"),
     "g": Parameter("g", "m/s^2", 0.0, False, None, "g"),
+    "omega_v": Parameter("omega_v", "rad/s", 0.0, True, None, "valve"),
+    "zeta_v": Parameter("zeta_v", "", 0.0, False, None, "valve"),
+    **{k: Parameter(k, u, 0.0, k in ("stribeck_speed", "speed_scale"), None, "friction") for k, u in (
+        ("coulomb", "N m"), ("viscous", "N m s/rad"), ("stribeck", "N m"), ("stribeck_speed", "rad/s"),
+        ("speed_scale", "rad/s"))},
+    **{k: Parameter(k, u, 0.0, False, None, "sensors") for k, u in SENSOR_FIELDS.items()},
+}  # fmt: skip
+PER_JOINT_KINDS = ("actuator", "valve", "friction", "sensors")
+
+
+def _part(plant: Plant, kind: str):
+    """The plant's part that holds a real-loop parameter: its valve, friction or sensors."""
+    return {"valve": plant.actuators.valve, "friction": plant.actuators.friction, "sensors": plant.sensors}[kind]
+
+
+_PART_PATH = {
+    "valve": lambda p: p.actuators.valve,
+    "friction": lambda p: p.actuators.friction,
+    "sensors": lambda p: p.sensors,
+}
+_PART_HINT = {
+    "valve": "a valve with that parameter (e.g. valve=jaxhydro.SecondOrderValve(...), --valve second-order)",
+    "friction": "friction (friction=jaxhydro.Friction(...), or a 'friction' table in the loop file)",
+    "sensors": "sensors (sensors=jaxhydro.Sensors(...), --sensors FILE)",
 }
 
 
@@ -144,6 +175,13 @@ def check_plant(plant: Plant, names) -> None:
             )
     if "g" in names and not np.allclose(np.asarray(plant.gravity)[:2], 0.0):
         raise ValueError("uncertainty on 'g' needs gravity along -z (as default_plant builds it)")
+    for name in names:
+        kind = PARAMETERS[name].kind
+        if kind in _PART_PATH and not hasattr(_part(plant, kind), name):
+            part = _part(plant, kind)
+            has = "none" if part is None else type(part).__name__
+            raise ValueError(f"uncertainty on {name!r}: the nominal plant's {kind} ({has}) has no {name}; "
+                             f"give the nominal plant {_PART_HINT[kind]}")  # fmt: skip
 
 
 def nominal(plant: Plant, name: str):
@@ -159,6 +197,8 @@ def nominal(plant: Plant, name: str):
     kind = get(name).kind
     if kind == "actuator":
         return getattr(plant.actuators, name)
+    if kind in _PART_PATH:
+        return jnp.broadcast_to(jnp.asarray(getattr(_part(plant, kind), name)), (plant.n_joints,))
     if kind == "arm":
         return _arm_symbols(plant.arm)[name]
     if kind == "payload":
@@ -192,6 +232,13 @@ def apply(plant: Plant, values: dict) -> Plant:
         new = [jnp.broadcast_to(jnp.asarray(act_kw[k], dtype=getattr(act, k).dtype), (n,)) for k in names]
         act = eqx.tree_at(lambda a: [getattr(a, k) for k in names], act, new)
     out = eqx.tree_at(lambda p: (p.arm, p.actuators), plant, (arm, act))
+    for kind, path in _PART_PATH.items():
+        kw = {k: v for k, v in values.items() if PARAMETERS[k].kind == kind}
+        if kw:
+            part, n = path(out), plant.n_joints
+            new = [jnp.broadcast_to(jnp.asarray(v, dtype=float), (n,)) for v in kw.values()]
+            out = eqx.tree_at(lambda p: [getattr(path(p), k) for k in kw], out, new)
+            del part
     if "U_max" in values:
         out = eqx.tree_at(lambda p: p.u_max, out, jnp.asarray(values["U_max"], dtype=plant.u_max.dtype))
     if "g" in values:
