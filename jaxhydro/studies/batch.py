@@ -21,8 +21,12 @@ from .. import _xla, capacity
 from ..kernels.arm import ArmSpec, UnsupportedArm
 from ..kernels.plant import kernel_spec_and_reason
 from ..rollout import _prepare, run_prepared
+from ..rollout.feedback import Feedback
 from ..utils import gc_paused, start_compiling
+from ..valve import substeps_for
 from . import parameters
+
+SAMPLE = "sample"  # the values' entry with each sample's index, where the sensors' noise needs it
 
 PER_JOINT_METRICS = ("rms_error", "max_error", "rms_u", "u_total_variation", "peak_load_pressure", "time_at_limit")
 
@@ -48,8 +52,8 @@ def _probe_spec(plant, probes):
     if nominal is None:
         raise UnsupportedArm(why)
     plants = [plant] + [parameters.apply(plant, v) for v in probes]
-    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *plants)
-    return ArmSpec.from_arm(stacked.arm, stacked.gravity, batched=True)
+    arm, gravity = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *[(p.arm, p.gravity) for p in plants])
+    return ArmSpec.from_arm(arm, gravity, batched=True)
 
 
 def check_study_capacity(plant, reference, uncertainty, t_final) -> None:
@@ -77,37 +81,52 @@ class SampleRollout(eqx.Module):
     max_error: jax.Array
     cfg: object = eqx.field(static=True)
     spec: object = eqx.field(static=True)
+    feedback: Feedback | None = None
 
     @classmethod
     def build(cls, plant, controller, reference, uncertainty, t_final=3.0, dt=1e-3, *, save_every=1,
-              checkpoint=False, max_error=float(np.pi), delay=0):  # fmt: skip
-        """Check the settings (before anything compiles) and fix the static parts (`delay`:
-        control periods between a measurement and its command, as in `jaxhydro.simulate`)."""
+              checkpoint=False, max_error=float(np.pi), delay=0, estimator=None, seed=0):  # fmt: skip
+        """Check the settings (before anything compiles) and fix the static parts (`delay`,
+        `estimator`: as in `jaxhydro.simulate`; sample i's sensor noise from
+        fold_in(key(seed), i)). The RK4 steps per period resolve the fastest valve the
+        study may draw (`valve.substeps_for`)."""
         parameters.check_plant(plant, uncertainty.names)
         check_study_capacity(plant, reference, uncertainty, t_final)
+        support = uncertainty.support(plant)
+        fastest = parameters.apply(plant, {"omega_v": support["omega_v"][1]}) if "omega_v" in support else plant
         cfg, _, x0, max_error = _prepare(
             plant, controller, reference, t_final, dt, save_every=save_every, checkpoint=checkpoint,
-            max_error=max_error, kernel="reference", delay=delay,
+            max_error=max_error, kernel="reference", delay=delay, substeps=substeps_for(fastest.valve, dt),
         )  # fmt: skip
-        support = uncertainty.support(plant)
+        feedback = Feedback.of(plant, estimator, jax.random.fold_in(jax.random.key(seed), 0x5E45))
         probes = [{k: (lo if i == 0 else hi) for k, (lo, hi) in support.items()} for i in (0, 1)]
         try:
             spec = _probe_spec(plant, probes)
         except UnsupportedArm as exc:
             warnings.warn(f"the study uses the reference rollout: {exc}", stacklevel=3)
             spec = None
-        return cls(plant, controller, reference, x0, max_error, cfg, spec)
+        return cls(plant, controller, reference, x0, max_error, cfg, spec, feedback)
 
     def plant_for(self, values: dict):
-        """The sample's plant."""
-        return parameters.apply(self.plant, values)
+        """The sample's plant (`values` without its `SAMPLE` index)."""
+        return parameters.apply(self.plant, {k: v for k, v in values.items() if k != SAMPLE})
 
     def __call__(self, values: dict):
-        return self.simulate(self.plant_for(values))
+        return self.simulate(self.plant_for(values), values.get(SAMPLE))
 
-    def simulate(self, p):
-        """The closed loop on plant p (one sample's, from `plant_for`)."""
-        return run_prepared(p, self.controller, self.reference, self.x0, self.max_error, self.cfg, self.spec)
+    def simulate(self, p, index=None):
+        """The closed loop on plant p (one sample's, from `plant_for`); `index`: the sample's,
+        which its sensor noise is drawn for (fold_in(key, index))."""
+        feedback = self.feedback
+        if feedback is not None and index is not None:
+            key = jax.random.fold_in(feedback.key, jnp.asarray(index).astype(jnp.uint32))
+            feedback = eqx.tree_at(lambda f: f.key, feedback, key)
+        return run_prepared(p, self.controller, self.reference, self.x0, self.max_error, self.cfg, self.spec, feedback)
+
+    @property
+    def needs_index(self) -> bool:
+        """Whether each sample's values must carry its index (`SAMPLE`): the sensors draw noise."""
+        return self.feedback is not None and self.plant.sensors is not None
 
     def metrics(self, values: dict) -> dict:
         return metrics(self(values))

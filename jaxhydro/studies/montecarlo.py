@@ -190,8 +190,10 @@ def write_samples_csv(path, columns: dict) -> None:
 
 
 def _config(plant, controllers, reference, uncertainty, n_samples, seed, chunk, t_final, dt, envelope_every,
-            delay=0):
+            delay=0, estimator=None):
     realism = dict(delay=int(delay)) if delay else {}  # an ideal loop's config as it always was
+    if estimator is not None:
+        realism["estimator"] = f"{type(estimator).__name__}:{fingerprint(estimator)}"
     return dict(**realism,
         n_samples=int(n_samples), seed=int(seed), chunk=int(chunk), t_final=float(t_final), dt=float(dt),
         envelope_every=int(envelope_every), uncertainty=uncertainty.to_json(),
@@ -251,15 +253,18 @@ def _load_chunk(path):
         return z["indices"], values, results
 
 
-def run_chunk(programs, uncertainty, plant, key, indices, devices=None):
+def run_chunk(programs, uncertainty, plant, key, indices, devices=None, indexed=False):
     """Sample `indices`, reject the non-physical ones, run every controller's program.
     programs: controller -> a function returning its program (`batch.metrics_program`
     compiled, the waiter of `batch.compile_in_background`), called once the samples are
-    drawn. Returns (values, {controller: metrics}) as NumPy arrays."""
+    drawn; `indexed`: the programs take each sample's index (`batch.SAMPLE`, for its sensor
+    noise). Returns (values, {controller: metrics}) as NumPy arrays."""
     values = uncertainty.sample(key, indices, plant)
     ok = uncertainty.physical(values)
     nominal = {n: np.broadcast_to(np.asarray(batch_lib.parameters.nominal(plant, n)), v.shape[1:]) for n, v in values.items()}
     safe = {n: np.where(ok.reshape((-1,) + (1,) * (v.ndim - 1)), v, nominal[n]) for n, v in values.items()}
+    if indexed:
+        safe[batch_lib.SAMPLE] = np.asarray(indices, dtype=float)
     results = {}
     for name, program in programs.items():
         m = batch_lib.run_batch(program(), safe, devices)
@@ -275,7 +280,7 @@ def run_chunk(programs, uncertainty, plant, key, indices, devices=None):
 def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n_samples: int, *, seed: int = 0,
                 chunk: int = 2048, out=None, resume: bool = False, t_final: float = 3.0, dt: float = 1e-3,
                 envelope_every: int = 10, max_error: float = float(np.pi), progress: bool = True,
-                devices=None, delay: int = 0) -> MonteCarloResult:  # fmt: skip
+                devices=None, delay: int = 0, estimator=None) -> MonteCarloResult:  # fmt: skip
     """Run `n_samples` closed loops per controller (`controllers`: name -> designed controller).
 
     Arguments:
@@ -298,6 +303,9 @@ def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n
         progress: show a progress bar.
         devices: the devices to shard a chunk over (default: this process's).
         delay: control periods between a measurement and its command (`jaxhydro.simulate`).
+        estimator: what the controllers see of the plant's `sensors` (`jaxhydro.simulate`;
+            None: the exact state); sample i's noise is drawn from a key of (seed, i), so
+            a sample's run does not depend on the chunk it falls in.
 
     Returns:
         A `MonteCarloResult`. Every setting is checked before anything compiles.
@@ -310,14 +318,15 @@ def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n
         raise ValueError("controllers must name at least one designed controller")
     rollouts = {
         name: batch_lib.SampleRollout.build(plant, c, reference, uncertainty, t_final, dt, save_every=envelope_every,
-                                            max_error=max_error, delay=delay)  # fmt: skip
+                                            max_error=max_error, delay=delay, estimator=estimator, seed=seed)  # fmt: skip
         for name, c in controllers.items()
     }
+    indexed = next(iter(rollouts.values())).needs_index
     cfg = next(iter(rollouts.values())).cfg
     check_settings(n_samples, chunk, cfg.n_steps, plant.n_joints, envelope_every)
     chunk = balanced_chunk(n_samples, chunk, len(devices or jax.local_devices()))
     config = _config(plant, controllers, reference, uncertainty, n_samples, seed, chunk, t_final, dt, envelope_every,
-                     delay)
+                     delay, estimator)
     if out is None and jax.process_count() > 1:
         raise ValueError("a study over several processes needs an output folder (out) that all of them share")
     store = _open_store(out, config, resume) if out is not None else None
@@ -332,10 +341,12 @@ def monte_carlo(plant, controllers: dict, reference, uncertainty: Uncertainty, n
     # every controller's chunk program compiles in the background while the first chunk is sampled
     # (held here until the clock stops: freeing them takes a moment)
     shapes = {n: (chunk,) + np.shape(batch_lib.parameters.nominal(plant, n)) for n in uncertainty.names}
+    if indexed:
+        shapes[batch_lib.SAMPLE] = (chunk,)
     programs = {name: batch_lib.compile_in_background(batch_lib.metrics_program(r), shapes, devices)
                 for name, r in rollouts.items()} if todo else {}  # fmt: skip
     in_memory, marks, sizes = _run_chunks(programs, uncertainty, plant, key, todo, chunk, n_samples, store, devices,
-                                          progress)  # fmt: skip
+                                          progress, indexed)  # fmt: skip
     n_run = sum(min(chunk, n_samples - k * chunk) for k in todo)
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
@@ -368,7 +379,7 @@ def _write_results(store, summary, values, per_ctrl) -> None:
     write_samples_csv(store / "samples.csv", sample_columns(values, per_ctrl))
 
 
-def _run_chunks(programs, uncertainty, plant, key, todo, chunk, n_samples, store, devices, progress):
+def _run_chunks(programs, uncertainty, plant, key, todo, chunk, n_samples, store, devices, progress, indexed=False):
     """Run chunks `todo` with `programs` (`run_chunk`), each saved to `store` as it finishes
     (or kept in memory where store is None: returned, chunk -> (indices, values, results)),
     and the clock marks of `_timing`: now (the programs lowered), then each chunk's end,
@@ -379,7 +390,7 @@ def _run_chunks(programs, uncertainty, plant, key, todo, chunk, n_samples, store
     for k in todo:
         lo, hi = k * chunk, min((k + 1) * chunk, n_samples)
         idx = np.arange(lo, lo + chunk)  # a full chunk (one compiled shape); the tail is dropped
-        values, results = run_chunk(programs, uncertainty, plant, key, idx, devices)
+        values, results = run_chunk(programs, uncertainty, plant, key, idx, devices, indexed)
         values = {n: v[: hi - lo] for n, v in values.items()}
         results = {c: {n: v[: hi - lo] for n, v in r.items()} for c, r in results.items()}
         if store is not None:
