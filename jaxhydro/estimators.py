@@ -28,6 +28,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import _checks
+from .plant import Plant
 from .sensors import Measurement
 from .utils import as_float
 
@@ -333,3 +334,125 @@ class LevantDifferentiator(AbstractEstimator):
         v2 = -k3 * big_l * signed_power(e, 0.0, eps)
         z_next = jnp.stack([z0 + dt * v0 + 0.5 * dt * dt * z2, z1 + dt * v1, z2 + dt * v2], axis=-1)
         return state.z.reshape(-1), LevantState(z=z_next)
+
+
+class ObserverState(eqx.Module):
+    """`PressureObserver`'s state.
+
+    Attributes:
+        velocity: the state of its velocity estimator (a pytree of arrays).
+        acc: (N,) the filtered thm'' at the previous sample, rad/s^2.
+    """
+
+    velocity: object
+    acc: Float[Array, " n"]
+
+
+# PressureObserver's default velocity estimator: Levant's differentiator with L = 300
+# rad/s^3 (about 3.4 times the paper motion's max |thm'''| of 89 rad/s^3).
+PRESSURE_OBSERVER_LIPSCHITZ = 300.0
+
+
+def _default_velocity() -> AbstractEstimator:
+    return LevantDifferentiator(PRESSURE_OBSERVER_LIPSCHITZ)
+
+
+class PressureObserver(AbstractEstimator):
+    """The motor accelerations from the measured load pressures through a model of the plant.
+
+    The motor equation (docs/model.md 2) coupled to the arm gives thm'' algebraically
+    from (thm, thm', P_L)::
+
+        J_tot thm'' = Dm P_L - Bm thm' - G thm - G Gn thm^3 - F(thm') - Ng (c(q, q') + g(q))
+
+    with J_tot = diag(Jm) + Ng M(q) Ng, q = n_g thm, Ng = diag(n_g), F the shaft friction
+    (`Plant.physical_rhs`, whose thm'' row this is). At each sample the `velocity`
+    estimator gives thm and thm' from the angles; the measured P_L and those give thm''
+    through `model`, optionally through a first-order low-pass filter of cutoff f_c
+    (alpha = 1 - exp(-2 pi f_c dt), thm''_k = alpha a_k + (1 - alpha) thm''_k-1, a_k the
+    model's value; f_c = inf: a_k itself). x_hat = [thm, thm' of `velocity`, thm''] (the
+    velocity estimator's own thm'' is not used).
+
+    Accuracy: with the true plant as `model`, exact thm and thm', and the exact P_L, thm''
+    is exact (to rounding). A transducer noise of standard deviation sigma_p (Pa) reaches
+    thm'' as J_tot^-1 Dm sigma_p. A velocity error e_v (rad/s) adds
+    J_tot^-1 (Bm + n_g dc/dq') e_v, and a wrong model (e.g. its payload) its error in
+    J_tot thm'' + Ng (c + g), divided by J_tot: at rest, the model's gravity error alone.
+
+    There is no delay: thm'' is that of the present sample.
+    MEASURED_TABLE_PLACEHOLDER
+
+    Attributes:
+        model: the controller's model of the plant (a `jaxhydro.Plant`; its parameters
+            are leaves, so they may be traced, batched and differentiated).
+        velocity: the estimator of thm (rad) and thm' (rad/s) from the angles, any
+            `AbstractEstimator` (default `LevantDifferentiator(300.0)`, L = 300 rad/s^3).
+        cutoff: f_c, the low-pass filter's cutoff on the pressure-derived thm'', Hz
+            (> 0, inf for none, the default; a scalar or (N,) per joint).
+
+    Raises:
+        TypeError: `model` not a `jaxhydro.Plant`, or `velocity` not an estimator.
+        ValueError: a cutoff <= 0 or NaN, or an array of more than one dimension.
+    """
+
+    model: Plant
+    velocity: AbstractEstimator = eqx.field(default_factory=_default_velocity)
+    cutoff: Float[Array, "*n"] = eqx.field(converter=as_float, default=float("inf"))
+
+    def __check_init__(self):
+        if not isinstance(self.model, Plant):
+            raise TypeError(f"model must be a jaxhydro.Plant, got {type(self.model).__name__}")
+        if not isinstance(self.velocity, AbstractEstimator):
+            raise TypeError(f"velocity must be a jaxhydro estimator (e.g. LevantDifferentiator), got {self.velocity!r}")
+        _per_joint("cutoff", self.cutoff)
+        if _checks.is_concrete(self.cutoff) and not np.all(np.asarray(self.cutoff) > 0):
+            raise ValueError(f"cutoff must be in (0, inf] Hz, got {np.asarray(self.cutoff)}")
+
+    def alpha(self, dt) -> Float[Array, "*n"]:
+        """The filter's coefficient alpha = 1 - exp(-2 pi f_c dt), in (0, 1] (1 for f_c = inf).
+
+        Arguments:
+            dt: the control period, s.
+
+        Returns:
+            alpha, the shape of `cutoff`.
+        """
+        return -jnp.expm1(-2 * jnp.pi * self.cutoff * dt)
+
+    def acceleration(self, thm, thm_d, p_load) -> Float[Array, " n"]:
+        """The motor accelerations the model gives for (thm, thm', P_L), unfiltered.
+
+        Arguments:
+            thm: (N,) motor angles, rad.
+            thm_d: (N,) motor speeds, rad/s.
+            p_load: (N,) load pressures, Pa.
+
+        Returns:
+            (N,) thm'', rad/s^2, in the dtype of thm.
+        """
+        n = self.model.n_joints
+        for name, v in (("thm", thm), ("thm_d", thm_d), ("p_load", p_load)):
+            _checks.check_shape(name, v, (n,))
+        thm = jnp.asarray(thm)
+        y = jnp.stack([thm, jnp.asarray(thm_d, thm.dtype), jnp.asarray(p_load, thm.dtype)], axis=-1)
+        rate = self.model.physical_rhs(y.reshape(-1), jnp.zeros_like(thm))  # P_L's rate unused
+        return rate.reshape(n, 3)[:, 1].astype(thm.dtype)
+
+    def _joints(self, n_g) -> int:
+        n = self.model.n_joints
+        if np.shape(n_g) != (n,):
+            raise ValueError(f"n_g must have shape ({n},) (the model's joints), got {np.shape(n_g)}")
+        return n
+
+    def init(self, x0, measurement: Measurement, dt, n_g) -> ObserverState:
+        thm0, _, acc0 = _split(jnp.asarray(x0), self._joints(n_g))
+        velocity = self.velocity.init(x0, measurement, dt, n_g)
+        return ObserverState(velocity=velocity, acc=jnp.broadcast_to(acc0, thm0.shape))
+
+    def step(self, state: ObserverState, measurement: Measurement, dt, n_g):
+        x_v, velocity = self.velocity.step(state.velocity, measurement, dt, n_g)
+        thm, thm_d, _ = _split(x_v, self._joints(n_g))
+        raw = self.acceleration(thm, thm_d, measurement.p_load)
+        alpha = _like(self.alpha(dt), raw)
+        acc = alpha * raw + (1 - alpha) * state.acc.astype(raw.dtype)  # alpha = 1: raw exactly
+        return _join(thm, thm_d, acc), ObserverState(velocity=velocity, acc=acc)

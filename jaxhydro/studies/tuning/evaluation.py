@@ -17,7 +17,9 @@ def unseen_conditions(reference, uncertainty) -> dict:
     faster: the same motion in 90 % of its time (accelerations x1.23, where the default
     gains chatter on a share of the plants); heavier: payload uniform 10-15 kg (beyond the
     default box's 10 kg); weaker: supply pressure and bulk modulus uniform 0.75-0.9 x nominal
-    (the default box: 0.9-1.1).
+    (the default box: 0.9-1.1). Where the box varies the valve's bandwidth omega_v: the
+    plants at its low end, its middle and its high end (each +-2 %), and a slower valve
+    (0.6-0.9 x the low end): how the gains hold across valve bandwidths.
 
     Arguments:
         reference: the tuned motion (a `CycloidalReference`).
@@ -30,6 +32,14 @@ def unseen_conditions(reference, uncertainty) -> dict:
     from ..uncertainty import Uncertainty, Uniform
 
     d = uncertainty.dists
+    valves = {}
+    if "omega_v" in d:
+        lo, hi = (float(np.min(b)) for b in d["omega_v"].support())
+        rel, unit = d["omega_v"].relative, " x nominal" if d["omega_v"].relative else " rad/s"
+        for name, (a, b) in {"valve_low": (0.98 * lo, 1.02 * lo), "valve_mid": (0.98 * (lo * hi) ** 0.5, 1.02 * (lo * hi) ** 0.5),
+                             "valve_high": (0.98 * hi, 1.02 * hi), "valve_slower": (0.6 * lo, 0.9 * lo)}.items():  # fmt: skip
+            valves[name] = (f"omega_v uniform {a:.4g}-{b:.4g}{unit}", reference,
+                            Uncertainty({**d, "omega_v": Uniform(a, b, relative=rel, per_joint=d["omega_v"].per_joint)}))  # fmt: skip
     return {
         "faster": ("the motion in 90 % of its time", CycloidalReference(reference.q_start, reference.q_goal,
                                                                           0.9 * reference.duration), uncertainty),
@@ -37,11 +47,12 @@ def unseen_conditions(reference, uncertainty) -> dict:
         "weaker": ("Ps and beta_e uniform 0.75-0.9 x nominal", reference,
                    Uncertainty({**d, "Ps": Uniform(0.75, 0.9, relative=True),
                                 "beta_e": Uniform(0.75, 0.9, relative=True)})),
+        **valves,
     }  # fmt: skip
 
 
 def evaluate(plant, reference, uncertainty, candidates: dict, n_samples=512, seed=10_000, t_final=3.0, dt=1e-3,
-             cost=None, conditions=None) -> dict:  # fmt: skip
+             cost=None, conditions=None, delay=0, estimator=None) -> dict:  # fmt: skip
     """`assess` every candidate on independent plants of the box and under each unseen condition.
 
     Scored by the exact CVaR (the cost's smoothing off).
@@ -57,6 +68,8 @@ def evaluate(plant, reference, uncertainty, candidates: dict, n_samples=512, see
         dt: control period, s.
         cost: the `Cost` (default: `Cost()`).
         conditions: name -> (description, reference, uncertainty) (default: `unseen_conditions`).
+        delay: control periods between a measurement and its command (`jaxhydro.simulate`).
+        estimator: what the controller sees of the plant's sensors (`jaxhydro.simulate`).
 
     Returns:
         {"held_out": {name: assessment}, "unseen": {condition: {"description", name: assessment}}}.
@@ -66,7 +79,7 @@ def evaluate(plant, reference, uncertainty, candidates: dict, n_samples=512, see
     g0 = next(iter(candidates.values()))
     out = {}
     for cond, (desc, ref, unc) in [("held_out", ("the tuning box", reference, uncertainty))] + list(conditions.items()):
-        objective = make_objective(plant, g0, ref, unc, t_final, dt, cost)
+        objective = make_objective(plant, g0, ref, unc, t_final, dt, cost, delay=delay, estimator=estimator, seed=seed)
         draws = unc.draws(jax.random.PRNGKey(seed), np.arange(n_samples), plant)
         out[cond] = dict(description=desc, **{name: assess(objective, g, draws) for name, g in candidates.items()})
     return dict(held_out=out.pop("held_out"), unseen=out)

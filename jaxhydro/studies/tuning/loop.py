@@ -175,11 +175,12 @@ class _Problem:
         return out
 
 
-def _build(plant, reference, uncertainty, gains0, cost, run: dict) -> _Problem:
+def _build(plant, reference, uncertainty, gains0, cost, run: dict, estimator=None) -> _Problem:
     """The objective and the batches of a run with settings `run` (`tune`'s)."""
     batch, vertices, seed = run["batch"], run["vertices"], run["seed"]
     objective = make_objective(plant, gains0, reference, uncertainty, run["t_final"], run["dt"], cost,
-                               batch=batch + vertices)  # fmt: skip
+                               batch=batch + vertices, delay=run.get("delay", 0), estimator=estimator,
+                               seed=seed)  # fmt: skip
     eval_draws = evaluation_draws(uncertainty, plant, seed, run["eval_batch"], run["eval_vertices"])
     fixed = training_draws(uncertainty, plant, seed, batch, vertices=vertices)
     tail = run["tail"] if 0 < run["tail"] < _size(fixed) else 0  # a tail of the whole batch is the plain gradient
@@ -278,20 +279,21 @@ def _run_settings(steps, checkpoint_every, max_start_failures, cost, **run) -> d
     return run
 
 
-def _settings(plant, controller, reference, uncertainty, optimiser, gains0, cost, **run) -> dict:
+def _settings(plant, controller, reference, uncertainty, optimiser, gains0, cost, estimator=None, **run) -> dict:
     """Everything that decides a run's steps (not how many: a resume may run further)."""
     from ..montecarlo import fingerprint
 
+    realism = {} if estimator is None else dict(estimator=f"{type(estimator).__name__}:{fingerprint(estimator)}")
     return dict(controller=controller, optimiser=optimiser.settings(), **run, cost=cost.to_json(),
                 uncertainty=uncertainty.to_json(), start_gains=gains0.to_json(), plant=fingerprint(plant),
-                reference=fingerprint(reference))  # fmt: skip
+                reference=fingerprint(reference), **realism)  # fmt: skip
 
 
 def tune(plant, controller: str, reference, uncertainty, *, method: str | None = None, optimizer=None, steps=200,
          batch=DEFAULT_GRADIENT_BATCH, fresh_samples=True, seed=0, t_final=3.0, dt=1e-3, init: dict | None = None,
          tune_c3=False, schedule=0, cost: Cost | None = None, vertices=0, eval_vertices=None, eval_every=10,
          eval_batch=None, tail=0, max_start_failures=DEFAULT_MAX_START_FAILURES, checkpoint_every=10, out=None,
-         resume=False, progress=True, log=print, **options) -> TuneResult:  # fmt: skip
+         resume=False, progress=True, log=print, delay=0, estimator=None, **options) -> TuneResult:  # fmt: skip
     """Tune a controller's gains on `plant` (the nominal) against `uncertainty`.
 
     Each step hands the batch cost's gradient to the optimiser (`Adam`, `LBFGS`, `Optax`,
@@ -331,6 +333,11 @@ def tune(plant, controller: str, reference, uncertainty, *, method: str | None =
             `steps`, the checkpointing and the log) raises ValueError naming each.
         progress: show a progress bar.
         log: where messages go.
+        delay: control periods between a measurement and its command (`jaxhydro.simulate`);
+            the valve, friction and sensors are the plant's (`default_plant(valve=...)`), and
+            the uncertainty may vary them (e.g. omega_v): the gains are tuned robust to them.
+        estimator: what the controller sees of the plant's sensors (`jaxhydro.simulate`);
+            the batch's i-th plant draws the noise of index i.
         **options: settings of `method`'s class (`Adam`: learning_rate, clip, ...; `LBFGS`:
             max_step, max_backtracks, ...); the other class's are ignored.
 
@@ -345,12 +352,12 @@ def tune(plant, controller: str, reference, uncertainty, *, method: str | None =
                         dt=float(dt), schedule=schedule, tune_c3=tune_c3, tail=tail,
                         eval_batch=batch if eval_batch is None else eval_batch,
                         eval_vertices=(64 if vertices else 0) if eval_vertices is None else eval_vertices,
-                        eval_every=eval_every)  # fmt: skip
+                        eval_every=eval_every, **({"delay": delay} if delay else {}))  # fmt: skip
     gains0 = initial_gains(controller, plant, reference, init, tune_c3, schedule, t_final)
-    settings = _settings(plant, controller, reference, uncertainty, optimiser, gains0, cost, **run)
+    settings = _settings(plant, controller, reference, uncertainty, optimiser, gains0, cost, estimator, **run)
     like = dict(gains=gains0, state=optimiser.init(gains0), best=gains0)
     restored = checkpoint.open_run(out, settings, like, resume) if out is not None else None
-    problem = _build(plant, reference, uncertainty, gains0, cost, run)
+    problem = _build(plant, reference, uncertainty, gains0, cost, run, estimator)
     fixed_ready, all_ready = problem.compile(gains0, check_start=restored is None)
     if restored is not None:
         all_ready()

@@ -68,10 +68,10 @@ class Objective(eqx.Module):
         ctrl = gains.design(self.nominal, self.reference)
         ro = eqx.tree_at(lambda r: r.controller, self.rollout, ctrl)
 
-        def one(ro, d):
+        def one(ro, d, index):
             values = self.uncertainty_values(d)
             plant = ro.plant_for(values)  # built once: the rollout and the margin share it
-            result = ro.simulate(plant)
+            result = ro.simulate(plant, index)  # the sensors' noise of the batch's index-th plant
             cost, terms, ok, chattering = self.cost.per_sample(result, plant, self.t_final)
             margin = jnp.zeros((), cost.dtype)
             if isinstance(ctrl.at(0.0), PISMC):  # on this sample's plant: a stiffer one has less margin
@@ -87,14 +87,14 @@ class Objective(eqx.Module):
                         worst_max=jnp.max(s.max_error), tv=jnp.sum(s.u_total_variation),
                         pressure=jnp.max(s.peak_load_pressure / plant.actuators.Ps))  # fmt: skip
 
-        per_sample = jax.vmap(one, in_axes=(None, 0))
+        per_sample = jax.vmap(one, in_axes=(None, 0, 0))
         n = _size(draws)
         if self.mesh is not None and self.mesh.size > 1 and n % self.mesh.size == 0 and n >= 8 * self.mesh.size:
             # each device runs its share as its own program: XLA's automatic partitioning of this
             # program compiles slower and can hang on CPU devices with the margin's eigvalsh
-            per_sample = jax.shard_map(per_sample, mesh=self.mesh, in_specs=(P(), P("batch")), out_specs=P("batch"),
-                                       check_vma=False)
-        return per_sample(ro, draws)
+            per_sample = jax.shard_map(per_sample, mesh=self.mesh, in_specs=(P(), P("batch"), P("batch")),
+                                       out_specs=P("batch"), check_vma=False)  # fmt: skip
+        return per_sample(ro, draws, jnp.arange(n))
 
     def __call__(self, gains, draws):
         """The batch cost of `gains` over `draws`.
@@ -132,7 +132,8 @@ class Objective(eqx.Module):
 
 
 def make_objective(plant, gains, reference, uncertainty, t_final=3.0, dt=1e-3, cost: Cost | None = None,
-                   devices=None, checkpoint: bool | None = None, batch: int | None = None) -> Objective:  # fmt: skip
+                   devices=None, checkpoint: bool | None = None, batch: int | None = None, delay: int = 0,
+                   estimator=None, seed: int = 0) -> Objective:  # fmt: skip
     """The batch cost `objective(gains, draws) -> (cost, aux)` that `tune` minimises.
 
     Arguments:
@@ -148,11 +149,15 @@ def make_objective(plant, gains, reference, uncertainty, t_final=3.0, dt=1e-3, c
         checkpoint: the reverse-mode scheme of the loop (`worstcase.gradient_rollout`; None:
             chosen by the memory it would keep for `batch` samples, `worstcase.use_segments`).
         batch: the most samples differentiated at once.
+        delay: control periods between a measurement and its command (`jaxhydro.simulate`).
+        estimator: what the controller sees of the plant's sensors (`jaxhydro.simulate`).
+        seed: the sensors' noise seed: the batch's i-th plant draws the noise of index i.
 
     Returns:
         The `Objective`.
     """
-    ro = gradient_rollout(plant, gains.design(plant, reference), reference, uncertainty, t_final, dt, checkpoint, batch)
+    ro = gradient_rollout(plant, gains.design(plant, reference), reference, uncertainty, t_final, dt, checkpoint, batch,
+                          delay=delay, estimator=estimator, seed=seed)  # fmt: skip
     return Objective(ro, reference, plant, _Values(_Hashable(uncertainty), plant), cost if cost is not None else Cost(),
                      float(t_final), jnp.linspace(0.0, t_final, 61),
                      Mesh(np.array(devices or jax.local_devices()), ("batch",)))  # fmt: skip

@@ -59,6 +59,7 @@ def run(plant, controller, reference, uncertainty, out, *, steps=200, batch=DEFA
     # a bad gains file or schedule is refused before anything is written
     initial_gains(controller, plant, reference, init, schedule=kw.get("schedule", 0), t_final=t_final)
     out = pathlib.Path(out)
+    loop = dict(delay=kw.get("delay", 0), estimator=kw.get("estimator"))  # the real loop's, for every evaluation
     res = tune(plant, controller, reference, uncertainty, optimizer=optimiser, steps=steps, batch=batch, seed=seed,
                t_final=t_final, dt=dt, init=init, out=out, resume=resume, progress=progress, log=log, **kw)  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
@@ -73,28 +74,30 @@ def run(plant, controller, reference, uncertainty, out, *, steps=200, batch=DEFA
         uncertainty=uncertainty.to_json(), cost=cost.to_json(), start_gains=res.start.to_json(), tuned_gains=gains,
         eval_cost=dict(start=res.start_eval, tuned=res.best_eval), wall_s=res.wall_s, rollouts=res.rollouts(),
         warnings=res.warnings, start_failures=res.start_failures,
-        rejected_steps=sum(not h["accepted"] for h in res.history),
+        rejected_steps=sum(not h["accepted"] for h in res.history), delay=loop["delay"],
+        estimator=None if loop["estimator"] is None else type(loop["estimator"]).__name__,
     )  # fmt: skip
     candidates = {"start": res.start, "tuned": res.gains}
     if baseline_methods:
         report["baselines"] = compare(plant, reference, uncertainty, res, batch=batch, seed=seed, t_final=t_final,
                                       dt=dt, cost=kw.get("cost"), vertices=vertices, methods=baseline_methods,
-                                      out=out, log=log)  # fmt: skip
+                                      out=out, log=log, **loop)  # fmt: skip
         for m, r in report["baselines"].items():
             if isinstance(r, dict) and "gains" in r:
                 candidates[m] = initial_gains(controller, plant, reference, r["gains"])
     conditions = unseen_conditions(reference, uncertainty)
     log(f"  held-out evaluation: {holdout} plants and {len(conditions)} unseen conditions, {', '.join(candidates)}")
     ev = evaluate(plant, reference, uncertainty, candidates, holdout, seed + 10_000, t_final, dt, kw.get("cost"),
-                  conditions)  # fmt: skip
+                  conditions, **loop)  # fmt: skip
     report.update(held_out=dict(n_samples=holdout, seed=seed + 10_000, **ev["held_out"]), unseen=ev["unseen"],
                   verdict=verdict(ev))  # fmt: skip
     (out / "report.json").write_text(json.dumps(report, indent=1))
-    _figures(plant, controller, reference, uncertainty, res, out, holdout, seed, t_final, dt, optimiser.name, progress)
+    _figures(plant, controller, reference, uncertainty, res, out, holdout, seed, t_final, dt, optimiser.name, progress,
+             loop)  # fmt: skip
     return report
 
 
-def _figures(plant, controller, reference, uncertainty, res, out, holdout, seed, t_final, dt, method, progress):
+def _figures(plant, controller, reference, uncertainty, res, out, holdout, seed, t_final, dt, method, progress, loop):
     """out/fig_cost.png (the cost curves) and out/fig_envelopes.png (held-out error envelopes)."""
     from ... import plotting
     from .. import montecarlo
@@ -106,7 +109,7 @@ def _figures(plant, controller, reference, uncertainty, res, out, holdout, seed,
                     out / "fig_cost.png", xlabel="step", ylabel="cost", title=f"tuning {controller} ({method})")  # fmt: skip
     ctrls = {"start": res.start.design(plant, reference), "tuned": res.gains.design(plant, reference)}
     mc = montecarlo.monte_carlo(plant, ctrls, reference, uncertainty, holdout, seed=seed + 10_000,
-                                chunk=min(holdout, 1024), t_final=t_final, dt=dt, progress=progress)  # fmt: skip
+                                chunk=min(holdout, 1024), t_final=t_final, dt=dt, progress=progress, **loop)  # fmt: skip
     bands = {f"{controller} {k}": montecarlo.envelope(mc.metrics[k]) for k in ctrls}
     plotting.error_envelopes(mc.t_envelope, bands, out / "fig_envelopes.png",
                              f"Held-out plants ({holdout}): start against tuned gains")  # fmt: skip
