@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -92,7 +93,49 @@ def throughput(batches, devices, repeats, budget_s, fresh, log):
                 common.save(name, res)
                 log(f"  throughput {key}: {case['trajectories_per_s']:.1f} traj/s "
                     f"(trace + compile {timing['compile_s']:.1f} s)")  # fmt: skip
+    res["real_loop"] = real_loop(max(devices), repeats, budget_s, log)
+    common.save(name, res)
     return res
+
+
+def real_loop_cases():
+    """name -> (description, plant, simulate's keyword arguments) of the real-loop cases: the
+    ideal loop, and a second-order valve at 80 Hz (zeta 0.7), one period of delay, encoders
+    and pressure transducers read through a filtered difference, at one RK4 step per period
+    and at the steps that resolve the valve (`jaxhydro.valve.substeps_for`)."""
+    plant, _, _ = setup()
+    valve = jh.SecondOrderValve(2 * np.pi * 80.0, 0.7)
+    sensors = jh.Sensors(angle_resolution=2 * np.pi / 2**20, pressure_noise=2e4)
+    real = eqx.tree_at(lambda p: (p.actuators.valve, p.sensors), plant, (valve, sensors), is_leaf=lambda x: x is None)
+    loop = dict(delay=1, estimator=jh.FilteredDifference(400.0), key=jax.random.key(0))
+    return {
+        "ideal": ("the paper's loop", plant, {}),
+        "real, 1 step": ("second-order valve 80 Hz, delay 1, sensors + filtered difference; 1 RK4 step per period",
+                         real, dict(substeps=1, **loop)),
+        "real, resolved": (f"the same, {jh.valve.substeps_for(valve, DT)} RK4 steps per period (substeps=None)",
+                           real, dict(substeps=None, **loop)),
+    }  # fmt: skip
+
+
+def real_loop(n_devices, repeats, budget_s, log, batch=1024):
+    """The real-loop cases against the ideal loop at `batch` (float64, sharded over
+    `n_devices`), timed in alternation (`common.time_interleaved`)."""
+    _, ctrl, ref = setup()
+    xs = sharded(payloads(batch), n_devices)
+    compiled, cases = {}, {}
+    for name, (desc, plant, kw) in real_loop_cases().items():
+        t0 = time.perf_counter()
+        compiled[name] = jax.jit(batch_rollout(plant, ctrl, ref, **kw)).lower(xs).compile()
+        cases[name] = dict(description=desc, compile_s=time.perf_counter() - t0)
+    timings = common.time_interleaved(compiled, xs, repeats=repeats, budget_s=budget_s)
+    base = timings["ideal"]["median_s"]
+    for name, t in timings.items():
+        _, status = compiled[name](xs)
+        cases[name].update(**t, trajectories_per_s=batch / t["median_s"], time_vs_ideal=t["median_s"] / base,
+                           finished=int(np.sum(np.asarray(status) == jh.Status.FINISHED)))  # fmt: skip
+        log(f"  real loop {name}: {cases[name]['trajectories_per_s']:.0f} traj/s, "
+            f"{cases[name]['time_vs_ideal']:.2f}x the ideal loop's time")  # fmt: skip
+    return dict(batch=batch, devices=n_devices, cases=cases)
 
 
 # --- breakdown of one control period -------------------------------------------
