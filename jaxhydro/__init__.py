@@ -27,7 +27,13 @@ from ._xla import xla_flags
 from .actuator import Actuators
 from .arm import Arm, anthropomorphic_arm
 from .controller import AbstractController, ControlInfo, ControllerState
-from .estimators import AbstractEstimator, ExactState, FilteredDifference, LevantDifferentiator
+from .estimators import (
+    AbstractEstimator,
+    ExactState,
+    FilteredDifference,
+    LevantDifferentiator,
+    PressureObserver,
+)
 from .friction import Friction
 from .ijc import IJC
 from .nominal import nominal_model
@@ -62,6 +68,7 @@ __all__ = [
     "FilteredDifference",
     "LevantDifferentiator",
     "Measurement",
+    "PressureObserver",
     "Sensors",
     "AbstractSwitching",
     "AbstractValve",

@@ -348,13 +348,13 @@ class ObserverState(eqx.Module):
     acc: Float[Array, " n"]
 
 
-# PressureObserver's default velocity estimator: Levant's differentiator with L = 300
-# rad/s^3 (about 3.4 times the paper motion's max |thm'''| of 89 rad/s^3).
-PRESSURE_OBSERVER_LIPSCHITZ = 300.0
+# PressureObserver's default velocity estimator: a filtered difference of cutoff 200 Hz
+# (velocity lag about 0.9 ms at dt = 1 ms); `PressureObserver`'s docstring says why.
+PRESSURE_OBSERVER_VELOCITY_CUTOFF = 200.0
 
 
 def _default_velocity() -> AbstractEstimator:
-    return LevantDifferentiator(PRESSURE_OBSERVER_LIPSCHITZ)
+    return FilteredDifference(PRESSURE_OBSERVER_VELOCITY_CUTOFF)
 
 
 class PressureObserver(AbstractEstimator):
@@ -375,18 +375,55 @@ class PressureObserver(AbstractEstimator):
 
     Accuracy: with the true plant as `model`, exact thm and thm', and the exact P_L, thm''
     is exact (to rounding). A transducer noise of standard deviation sigma_p (Pa) reaches
-    thm'' as J_tot^-1 Dm sigma_p. A velocity error e_v (rad/s) adds
-    J_tot^-1 (Bm + n_g dc/dq') e_v, and a wrong model (e.g. its payload) its error in
-    J_tot thm'' + Ng (c + g), divided by J_tot: at rest, the model's gravity error alone.
+    thm'' as J_tot^-1 Dm sigma_p (rad/s^2; the map is affine in P_L). A velocity error
+    e_v (rad/s) adds J_tot^-1 (Bm + Ng dc/dq' Ng) e_v. A model whose arm differs (e.g. in
+    its payload) errs by J_tot,m^-1 Ng (T - T_m), T and T_m the true and the model's
+    inverse dynamics at the true (q, q', q''): at rest, its gravity error divided by its
+    own J_tot.
 
-    There is no delay: thm'' is that of the present sample.
-    MEASURED_TABLE_PLACEHOLDER
+    There is no delay: thm'' is that of the present sample (f_c = inf).
+
+    Closed loop, measured (the paper's motion over 3 s, `PISMC.design(default_plant(),
+    ref)`, dt = 1 ms; the plant `default_plant(10.0)` with an encoder of 2^20 counts per
+    revolution, no angle noise, pressure noise sigma_p; max |q - q_ref| per joint, mrad;
+    the exact state gives 0.125 / 0.30 / 0.75)::
+
+        velocity       model  sigma_p = 0        2e4 Pa             1e5 Pa
+        Filtered 200   10 kg  0.115 0.317 0.765  0.131 0.326 0.803  0.383 0.359 0.952
+        Filtered 200    0 kg  4.82  3.84  21.6   4.82  3.84  21.5   4.82  3.84  21.4
+        Filtered 1000  10 kg  0.119 0.310 0.758  0.119 0.322 0.797  0.371 0.354 0.943
+        Levant 1e4     10 kg  0.122 0.305 0.755  0.125 0.312 0.788  0.359 0.357 0.940
+        Levant 3e3     10 kg  0.131 0.320 0.748  0.123 0.338 0.769  P_L > Ps at 0.51 s
+        Levant 2e3     10 kg  P_L > Ps at 0.27 s (0.17 s at L <= 1e3, exact angles too)
+        ExactState     10 kg  0.125 0.303 0.750  0.125 0.313 0.787  0.355 0.349 0.934
+
+    (Filtered f_c: `FilteredDifference(f_c)`, Hz; Levant L: `LevantDifferentiator(L)`,
+    rad/s^3; ExactState: the true thm and thm', thm'' from the pressure.)
+
+    Hence the default velocity, `FilteredDifference(200.0)`: the lowest cutoff that keeps
+    every error within 8 % of the exact velocity's at each noise level (150 Hz: up to
+    20 %, 100 Hz: up to 35 %); with the encoder's quantisation alone the rollout's
+    chattering detector stays off at 100 to 200 Hz and goes on from 400 Hz. Levant's differentiator needs L of 3e3 to 1e4 rad/s^3
+    (the closed loop's |thm'''| reaches 2e3 to 1.4e4 rad/s^3 in its first 50 ms,
+    against 89 rad/s^3 for the reference), fails under 1e5 Pa at L = 3e3, and sets the
+    detector off at L = 1e4 with the payload-free model. Pressure noise barely moves the
+    tracking but reaches the valve: with sigma_p = 2e4 Pa the input's second difference
+    (`Summary.u_high_frequency`) is about 43 V on joint 1 against 1.8 V without (0.02 V
+    with the exact state), and the chattering detector reports it with every velocity
+    estimator (ExactState included). `cutoff` trades it: 200 Hz divides it by 2.9 and
+    100 Hz by 5.6 at no cost in tracking (within 0.01 mrad); 50 Hz adds error (0.55 / 0.46 / 0.82 mrad at 2e4 Pa)
+    and loses the loop with Levant's differentiator. The default cutoff is inf (none):
+    the exact map. The model's payload matters most (its torque error divided by the
+    model's J_tot): a model 1 kg light gives 0.27 / 0.46 / 1.18 mrad, 2 kg light
+    0.54 / 0.64 / 2.13, 5 kg light 1.57 / 1.51 / 5.85 and the payload-free model
+    4.8 / 3.8 / 21.6 (sigma_p = 2e4 Pa).
 
     Attributes:
         model: the controller's model of the plant (a `jaxhydro.Plant`; its parameters
             are leaves, so they may be traced, batched and differentiated).
         velocity: the estimator of thm (rad) and thm' (rad/s) from the angles, any
-            `AbstractEstimator` (default `LevantDifferentiator(300.0)`, L = 300 rad/s^3).
+            `AbstractEstimator` (default `FilteredDifference(200.0)`, a 200 Hz cutoff;
+            `ExactState` reads the true thm and thm', as no rig can).
         cutoff: f_c, the low-pass filter's cutoff on the pressure-derived thm'', Hz
             (> 0, inf for none, the default; a scalar or (N,) per joint).
 
@@ -403,7 +440,7 @@ class PressureObserver(AbstractEstimator):
         if not isinstance(self.model, Plant):
             raise TypeError(f"model must be a jaxhydro.Plant, got {type(self.model).__name__}")
         if not isinstance(self.velocity, AbstractEstimator):
-            raise TypeError(f"velocity must be a jaxhydro estimator (e.g. LevantDifferentiator), got {self.velocity!r}")
+            raise TypeError(f"velocity must be a jaxhydro estimator, got {self.velocity!r}")
         _per_joint("cutoff", self.cutoff)
         if _checks.is_concrete(self.cutoff) and not np.all(np.asarray(self.cutoff) > 0):
             raise ValueError(f"cutoff must be in (0, inf] Hz, got {np.asarray(self.cutoff)}")
@@ -441,7 +478,9 @@ class PressureObserver(AbstractEstimator):
     def _joints(self, n_g) -> int:
         n = self.model.n_joints
         if np.shape(n_g) != (n,):
-            raise ValueError(f"n_g must have shape ({n},) (the model's joints), got {np.shape(n_g)}")
+            raise ValueError(
+                f"n_g must have shape ({n},) (the model's joints), got {np.shape(n_g)}"
+            )
         return n
 
     def init(self, x0, measurement: Measurement, dt, n_g) -> ObserverState:

@@ -77,6 +77,7 @@ class RolloutConfig:
     checkpoint: bool
     max_solver_steps: int
     delay: int = 0  # control periods between a measurement and the command computed from it
+    pressure_limit: float = 1.0  # a run stops where |P_L| > pressure_limit Ps
 
 
 def _seconds(name, v) -> float:
@@ -92,7 +93,7 @@ def _seconds(name, v) -> float:
     return float(arr)
 
 
-def _check_config(t_final, dt, substeps, mode, save_every, max_error, delay=0, valve=None):
+def _check_config(t_final, dt, substeps, mode, save_every, max_error, delay=0, valve=None, pressure_limit=1.0):
     """Check the settings; returns (n_steps, t_final, dt, substeps), substeps=None resolved
     to those that resolve the valve (`valve.substeps_for`)."""
     t_final, dt = _seconds("t_final", t_final), _seconds("dt", dt)
@@ -117,6 +118,9 @@ def _check_config(t_final, dt, substeps, mode, save_every, max_error, delay=0, v
         raise ValueError(f"delay must be a whole number of control periods >= 0, got {delay!r}")
     if delay and mode != "sampled":
         raise ValueError(f"delay={delay} needs mode='sampled' (a delay is counted in control periods)")
+    if not (isinstance(pressure_limit, (int, float, np.integer, np.floating)) and pressure_limit >= 1.0):
+        raise ValueError(f"pressure_limit must be a number >= 1 (times the supply pressure; inf: never stop on it), "
+                         f"got {pressure_limit!r}")  # fmt: skip
     if valve is not None and valve.n_states and mode != "sampled":
         raise ValueError(f"mode={mode!r}: a valve with dynamics ({type(valve).__name__}) needs mode='sampled'")
     return n_steps, t_final, dt, int(substeps)
@@ -174,6 +178,7 @@ def simulate(
     delay: int = 0,
     estimator=None,
     key=None,
+    pressure_limit: float = 1.0,
 ) -> SimResult:
     """Run the closed loop from t = 0 to t_final.
 
@@ -215,6 +220,10 @@ def simulate(
             `LevantDifferentiator`, ...); None: the exact state (`ExactState`).
         key: a `jax.random` key for the sensors' noise (sample k's from fold_in(key, k));
             None: `jax.random.key(0)`. The same key gives the same run.
+        pressure_limit: a run stops (`Status.OVERPRESSURE`) at the first sample where some
+            |P_L| exceeds pressure_limit x Ps (>= 1; inf: never, the peak is still in
+            `summary.peak_load_pressure`). Beyond Ps the valve passes no flow from the supply,
+            so P_L got there by the motor pumping against a closed port: the model's edge.
 
     Returns:
         A `SimResult`: saved samples (t, q, q_ref, u, sigma, load_pressure), `status`,
@@ -228,6 +237,7 @@ def simulate(
         plant, controller, reference, t_final, dt, substeps=substeps, mode=mode, x0=x0, save_every=save_every,
         solver=solver, rtol=rtol, atol=atol, max_error=max_error, checkpoint=checkpoint,
         max_solver_steps=max_solver_steps, kernel=kernel, check_capacity=check_capacity, delay=delay,
+        pressure_limit=pressure_limit,
     )  # fmt: skip
     feedback = _feedback(plant, estimator, key, cfg)
     return run_prepared(plant, controller, reference, x0, max_error, cfg, spec, feedback)
@@ -287,12 +297,13 @@ def run_prepared(plant, controller, reference, x0, max_error, cfg, spec, feedbac
 
 def _prepare(plant, controller, reference, t_final, dt, *, substeps=None, mode="sampled", x0=None, save_every=1,
              solver=None, rtol=1e-9, atol=1e-9, max_error=float(np.pi), checkpoint=False,
-             max_solver_steps=1_000_000, kernel="auto", spec=None, check_capacity=False, delay=0):  # fmt: skip
+             max_solver_steps=1_000_000, kernel="auto", spec=None, check_capacity=False, delay=0,
+             pressure_limit=1.0):  # fmt: skip
     """Check every setting (before anything is traced); return (cfg, spec or None, x0, max_error).
     With `check_capacity`, also the reference against the actuators (`capacity.check`)."""
     _check_arguments(plant, controller, reference)
     n_steps, t_final, dt, substeps = _check_config(t_final, dt, substeps, mode, save_every, max_error, delay,
-                                                   plant.valve if isinstance(plant, AbstractPlant) else None)  # fmt: skip
+                                                   plant.valve, pressure_limit)  # fmt: skip
     if kernel not in KERNELS:
         raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
     n = plant.n_joints
@@ -308,6 +319,7 @@ def _prepare(plant, controller, reference, t_final, dt, *, substeps=None, mode="
         n_steps=n_steps, dt=dt, substeps=int(substeps), mode=mode,
         save_every=int(save_every), solver=solver, rtol=float(rtol), atol=float(atol),
         checkpoint=bool(checkpoint), max_solver_steps=int(max_solver_steps), delay=int(delay),
+        pressure_limit=float(pressure_limit),
     )  # fmt: skip
     if x0 is None:
         x0 = reference.motor_state(jnp.zeros((), dtype=controller.n_g.dtype), controller.n_g)[0]

@@ -240,7 +240,7 @@ def _rollout(plant, controller, reference, x0, max_error, feedback, *, cfg, spec
     xd_tab, jd_tab = jax.vmap(lambda t: controller.desired(t, reference))(ts)
     qref_tab = jax.vmap(lambda t: reference(t)[0])(ts)
     ng = tuple(c.ng for c in kern.joints)
-    p_supply = tuple(c.ps for c in kern.joints)
+    p_supply = tuple(c.ps * cfg.pressure_limit if cfg.pressure_limit != 1.0 else c.ps for c in kern.joints)
     u_max = kern.u_max
 
     def observe(k, x, cstate, status, t_stop, acc, valid=True, advance=False):

@@ -100,7 +100,7 @@ def simulate_reference(plant, controller, reference, x0, max_error, feedback=Non
             u_cmd = jnp.stack(u_cmd)
         cstate_new = (cstate_new, est, pending)
         u = saturate(u_cmd, plant.input_limit)
-        code = sample_check(x, q - q_ref, p_l, plant.supply_pressure, max_error)
+        code = sample_check(x, q - q_ref, p_l, _stop_pressure(plant, cfg), max_error)
         alive, status, t_stop, acc = bookkeep(code, t, status, t_stop, acc, q - q_ref, u_cmd, p_l, plant.input_limit)
         return (t, x, q, q_ref, u, info.sigma, p_l), alive, cstate_new, status, t_stop, acc
 
@@ -142,6 +142,11 @@ def simulate_reference(plant, controller, reference, x0, max_error, feedback=Non
         t=ts, x=xs, q=qs, q_ref=qrefs, u=us, sigma=sigmas, load_pressure=pls,
         status=status, t_stop=t_stop, summary=acc.summary(plant.input_limit),
     )  # fmt: skip
+
+
+def _stop_pressure(plant, cfg):
+    """|P_L| beyond which a run stops: the supply pressure times `cfg.pressure_limit`."""
+    return plant.supply_pressure if cfg.pressure_limit == 1.0 else plant.supply_pressure * cfg.pressure_limit
 
 
 def _plant_rhs(plant, spec):
@@ -198,7 +203,7 @@ def _simulate_continuous(plant, controller, reference, x0, max_error, cfg, spec=
     q = jax.vmap(plant.joint_angles)(xs)
     q_ref = jax.vmap(lambda t: reference(t)[0])(ts)
     p_l = jax.vmap(plant.load_pressure)(xs)
-    codes = jax.vmap(lambda x, e, p: sample_check(x, e, p, plant.supply_pressure, max_error))(xs, q - q_ref, p_l)
+    codes = jax.vmap(lambda x, e, p: sample_check(x, e, p, _stop_pressure(plant, cfg), max_error))(xs, q - q_ref, p_l)
     codes = jnp.where(sol.result == diffrax.RESULTS.successful, codes, Status.SOLVER_FAILED)
     bad = codes != Status.FINISHED
     first = jnp.argmax(bad)
