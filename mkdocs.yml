@@ -61,6 +61,7 @@ nav:
       - Your own arm and controller: guides/custom-models.md
       - Monte Carlo: guides/monte-carlo.md
       - Tuning: guides/tuning.md
+      - The real loop: guides/real-loop.md
       - Benchmarks and performance: performance.md
   - The model: model.md
   - API reference:
@@ -68,6 +69,7 @@ nav:
       - Controllers and switching: api/controllers.md
       - References: api/references.md
       - Rollout: api/rollout.md
+      - The real loop: api/real-loop.md
       - Studies: api/studies.md
       - Design: api/design.md
       - Tuning: api/tuning.md

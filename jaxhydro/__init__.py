@@ -36,6 +36,7 @@ from .estimators import (
 )
 from .friction import Friction
 from .ijc import IJC
+from .loop import Loop
 from .nominal import nominal_model
 from .pismc import PISMC
 from .plant import (
@@ -81,6 +82,7 @@ __all__ = [
     "ControllerState",
     "CycloidalReference",
     "IJC",
+    "Loop",
     "PISMC",
     "RK4",
     "Scheduled",

@@ -10,6 +10,11 @@ Outputs in `out_dir`: fig1_tracking.png, fig2_error_0kg.png,
 fig3_error_10kg.png, fig4_inputs_pressures.png, fig5_chattering.png,
 metrics.json (one record per controller, payload and joint) and report.json
 (everything else, with the pass/fail of each bar).
+
+On a real loop (`jaxhydro.loop.Loop`: a valve with dynamics, a delay, friction, sensors,
+an estimator) every run goes through it; the controllers and the bounds stay those of the
+nominal model, and the check against the continuous-time loop, which a valve with
+dynamics, a delay, sensors or an estimator rule out, is skipped (report.json's "loop").
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import numpy as np
 from . import design, metrics, plotting
 from ._checks import check_output_folder
 from .ijc import IJC
+from .loop import Loop
 from .pismc import PISMC
 from .plant import default_plant
 from .reference import CycloidalReference
@@ -32,6 +38,9 @@ PAPER_MOTION = dict(q_start=[-0.8, -1.5, -0.5], q_goal=[1.0, 0.2, 1.2], duration
 PAYLOADS = (0.0, 10.0)
 T_FINAL, DT = 3.0, 1e-3
 CONTINUOUS = dict(mode="continuous", rtol=1e-9, atol=1e-9)  # the check of the sampled loop
+
+
+CONTINUOUS_CHECK = "sampled vs continuous < 10 % of PISMC's max error, 0 and 10 kg"
 
 
 def _batched(plant, controller, reference, payloads, **kw):
@@ -119,10 +128,10 @@ def _checks(runs, gap, ps) -> dict:
         "all default runs finished": bool(all(int(r.status) == Status.FINISHED for rs in runs.values() for r in rs)),
         # the zero-order hold moves the arm by O(dt) (3e-5 rad at 10 kg, halving with dt;
         # tests/test_rollout.py): small against the tracking error it is part of
-        "sampled vs continuous < 10 % of PISMC's max error, 0 and 10 kg": bool(
+        **({} if gap is None else {CONTINUOUS_CHECK: bool(
             all(g < 0.1 * float(np.max(maxe("PISMC", i))) for i, g in enumerate(gap))
-        ),
-    }
+        )}),
+    }  # fmt: skip
 
 
 def _report(kw, runs, bounds, worst, g_cert, g_paper, hitting, gap, checks) -> dict:
@@ -150,14 +159,14 @@ def _report(kw, runs, bounds, worst, g_cert, g_paper, hitting, gap, checks) -> d
                    for xi, h in zip(PAYLOADS, hs)}
             for name, hs in hitting.items()
         },  # fmt: skip
-        sampled_vs_continuous_max_rad={f"{xi:.0f}kg": g for xi, g in zip(PAYLOADS, gap)},
+        **({} if gap is None else dict(sampled_vs_continuous_max_rad={f"{xi:.0f}kg": g for xi, g in zip(PAYLOADS, gap)})),
         checks=checks,
-    )
+    )  # fmt: skip
 
 
 def _log_results(log, rows, report, bounds, worst, runs, out) -> None:
     g_cert, g_paper = report["certified_gammas"]["mu_based"], report["certified_gammas"]["paper_1_plus_beta"]
-    gap = list(report["sampled_vs_continuous_max_rad"].values())
+    gap = list(report.get("sampled_vs_continuous_max_rad", {}).values())
     log("")
     log(metrics.format_table(rows))
     log("")
@@ -172,13 +181,34 @@ def _log_results(log, rows, report, bounds, worst, runs, out) -> None:
         log(f"  certified run at {xi:.0f} kg: saturated {100 * float(np.mean(r.summary.saturated_fraction)):.1f} % "
             f"of samples, max error {float(np.max(r.summary.max_error)):.3g} rad, "
             f"TV(U) {float(np.sum(r.summary.u_total_variation)):.3g} V")  # fmt: skip
-    log("sampled vs continuous loop, max |dq|: " + ", ".join(f"{xi:.0f} kg {g:.3g} rad" for xi, g in zip(PAYLOADS, gap)))
+    if gap:
+        log("sampled vs continuous loop, max |dq|: " + ", ".join(f"{xi:.0f} kg {g:.3g} rad" for xi, g in zip(PAYLOADS, gap)))
+    for name, why in report.get("loop", {}).get("skipped_checks", {}).items():
+        log(f"  [skip] {name}: {why}")
     for name, ok in report["checks"].items():
         log(f"  [{'pass' if ok else 'FAIL'}] {name}")
     log(f"wrote {out}/ (figures, metrics.json, report.json) in {report['seconds']['total']:.1f} s")
 
 
-def run(out_dir="reproduce_out", log=print, gains: dict | None = None) -> dict:
+def skipped_checks(loop: Loop) -> dict:
+    """The study's checks that `loop` rules out: name -> why (none on the paper's loop).
+
+    Arguments:
+        loop: the loop the runs go through.
+
+    Returns:
+        {check name: the reason}.
+    """
+    if loop.continuous:
+        return {}
+    why = [what for what, on in (("a valve with dynamics", loop.valve is not None), ("a delay", loop.delay),
+                                 ("sensors", loop.sensors is not None), ("an estimator", loop.estimator is not None))
+           if on]  # fmt: skip
+    listed = ", ".join(why[:-1]) + " and " + why[-1] if len(why) > 1 else why[0]
+    return {CONTINUOUS_CHECK: f"it needs the continuous-time rollout, which cannot run {listed}"}
+
+
+def run(out_dir="reproduce_out", log=print, gains: dict | None = None, loop: Loop | None = None) -> dict:
     """Run the study, write figures and JSON into out_dir, return the report dict.
 
     Arguments:
@@ -186,30 +216,45 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None) -> dict:
         log: where the progress and the results' table go (a function of one string).
         gains: {"pismc": {...}, "ijc": {...}} gains files' contents (`jaxhydro tune`); left
             out, the defaults of docs/model.md 5-6. The unit-vector run uses PISMC's poles and gammas.
+        loop: the loop every run goes through (`jaxhydro.loop.Loop`; default: the paper's).
+            The controllers, the bounds and the certified gammas are those of the nominal
+            model; checks the loop rules out are skipped (`skipped_checks`) and listed in
+            report.json's "loop" with the loop file (`Loop.to_dict`).
 
     Returns:
         The report (as written to report.json).
+
+    Raises:
+        ValueError: scheduled gains, or a folder that cannot be written.
+        TypeError: `loop` not a `Loop`.
     """
     gains = gains or {}
     check_gains(gains)
+    loop = Loop() if loop is None else loop
+    if not isinstance(loop, Loop):
+        raise TypeError(f"loop must be a jaxhydro.loop.Loop or None, got {type(loop).__name__}")
     out = check_output_folder(out_dir, "out_dir")
     kw = {c: {k: v for k, v in gains.get(c, {}).items() if k != "controller"} for c in ("pismc", "ijc")}
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     ref = CycloidalReference(**PAPER_MOTION)
-    plant = default_plant(payload=0.0)
+    plant = default_plant(payload=0.0)  # the nominal model the controllers are designed on
     ctrls = _design(plant, ref, kw)
-    log("jaxhydro reproduce: default 3-DOF arm, paper motion, 1 kHz sampled loop, RK4 plant steps")
-    sampled, continuous = dict(t_final=T_FINAL, dt=DT), dict(t_final=T_FINAL, dt=DT, **CONTINUOUS)
-    first = plant.with_payload(PAYLOADS[0])  # as _batched passes it
-    compile_ahead([(first, c, ref, sampled) for c in ctrls.values()] + [(first, ctrls["PISMC"], ref, continuous)])
+    rig, real = loop.apply(plant), loop.options  # what every run goes through (the paper's: plant itself)
+    skipped = skipped_checks(loop)
+    log("jaxhydro reproduce: default 3-DOF arm, paper motion, 1 kHz sampled loop, RK4 plant steps"
+        + ("" if loop.ideal else f"; real loop: {loop.describe()}"))  # fmt: skip
+    sampled, continuous = dict(t_final=T_FINAL, dt=DT, **real), dict(t_final=T_FINAL, dt=DT, **CONTINUOUS)
+    first = rig.with_payload(PAYLOADS[0])  # as _batched passes it
+    compile_ahead([(first, c, ref, sampled) for c in ctrls.values()]
+                  + ([] if skipped else [(first, ctrls["PISMC"], ref, continuous)]))  # fmt: skip
     log(f"  rollout programs compiled ({time.perf_counter() - start:.1f} s)")
-    runs = {name: _batched(plant, c, ref, PAYLOADS) for name, c in ctrls.items()}
+    runs = {name: _batched(rig, c, ref, PAYLOADS, **real) for name, c in ctrls.items()}
     log(f"  closed-loop runs done ({time.perf_counter() - start:.1f} s)")
     # the figures drawn on a thread of their own meanwhile: the analysis below is mostly XLA's
     # compiling and running, which releases Python's lock
     figures = concurrent.futures.ThreadPoolExecutor(max_workers=1)
-    drawn = figures.submit(_figures, out, dict(runs), plant)
+    drawn = figures.submit(_figures, out, dict(runs), rig)
     figures.shutdown(wait=False)
 
     # uncertainty bounds and certified gammas (docs/model.md 4-5)
@@ -218,16 +263,17 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None) -> dict:
     g_cert = design.certified_gammas(ctrls["PISMC"], bounds)
     g_paper = design.certified_gammas(ctrls["PISMC"], bounds, paper=True)
     ctrls["PISMC certified"] = PISMC.design(plant, ref, **{**kw["pismc"], "gammas": g_cert})
-    runs["PISMC certified"] = _batched(plant, ctrls["PISMC certified"], ref, PAYLOADS)
+    runs["PISMC certified"] = _batched(rig, ctrls["PISMC certified"], ref, PAYLOADS, **real)
     log(f"  bounds and certified run done ({time.perf_counter() - start:.1f} s)")
 
-    # sampled against continuous (boundary layer, adaptive Tsit5)
-    cont = _batched(plant, ctrls["PISMC"], ref, PAYLOADS, **CONTINUOUS)
-    gap = [float(np.max(np.abs(np.asarray(s.q) - np.asarray(c.q)))) for s, c in zip(runs["PISMC"], cont)]
-    log(f"  continuous-time check done ({time.perf_counter() - start:.1f} s)")
+    gap = None
+    if not skipped:  # sampled against continuous (boundary layer, adaptive Tsit5)
+        cont = _batched(rig, ctrls["PISMC"], ref, PAYLOADS, **CONTINUOUS)
+        gap = [float(np.max(np.abs(np.asarray(s.q) - np.asarray(c.q)))) for s, c in zip(runs["PISMC"], cont)]
+        log(f"  continuous-time check done ({time.perf_counter() - start:.1f} s)")
 
     hitting = {
-        name: [design.hitting_report(plant.with_payload(xi), ctrls[name], ref, r) for xi, r in zip(PAYLOADS, runs[name])]
+        name: [design.hitting_report(rig.with_payload(xi), ctrls[name], ref, r) for xi, r in zip(PAYLOADS, runs[name])]
         for name in ("PISMC", "PISMC unit-vector", "PISMC certified")
     }
     rows = [rec for name, rs in runs.items() for xi, r in zip(PAYLOADS, rs) for rec in metrics.records(r, name, xi)]
@@ -236,6 +282,8 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None) -> dict:
 
     checks = _checks(runs, gap, float(plant.actuators.Ps[0]))
     report = _report(kw, runs, bounds, worst, g_cert, g_paper, hitting, gap, checks)
+    if not loop.ideal:
+        report["loop"] = dict(file=loop.to_dict(), description=loop.describe(), skipped_checks=skipped)
     report["seconds"] = dict(runs_and_analysis=elapsed_runs, total=time.perf_counter() - start)
     (out / "metrics.json").write_text(json.dumps(rows, indent=1))
     (out / "report.json").write_text(json.dumps(report, indent=1))

@@ -16,6 +16,9 @@ UNCERTAINTY_HELP = (
 )
 
 
+MARKER = "config.json"  # what a started study leaves in its folder
+
+
 def add_parser(sub) -> None:
     m = sub.add_parser(
         "montecarlo",
@@ -23,7 +26,8 @@ def add_parser(sub) -> None:
         description="Monte Carlo over plant parameters: every controller designed once on the nominal default arm, "
         "every sample runs the paper's closed loop (chunked, sharded over all local devices, results written per "
         "chunk). Then the worst case by gradient and the sensitivity ranking. Writes OUT/summary.json, "
-        "OUT/samples.csv (one row per sample), OUT/chunks/*.npz, OUT/envelope.npz and figures.",
+        "OUT/samples.csv (one row per sample), OUT/chunks/*.npz, OUT/envelope.npz and figures. On a real loop "
+        "(--loop and its flags) every sample runs through it, and OUT/loop.json records it.",
     )
     m.add_argument("--samples", type=positive_int, default=1000, help="number of sampled plants (default: %(default)s)")
     options.add_uncertainty(m, UNCERTAINTY_HELP)
@@ -59,6 +63,7 @@ def add_parser(sub) -> None:
                    help="adam step, as a fraction of each parameter's box (default: %(default)s)")  # fmt: skip
     m.add_argument("--sensitivity-batch", type=nonnegative_int, default=32,
                    help="samples the sensitivity gradient averages over; 0 skips it (default: %(default)s)")  # fmt: skip
+    options.add_loop(m)
     options.add_quiet(m)
     m.add_argument("--coordinator", metavar="HOST:PORT",
                    help="jax.distributed coordinator (e.g. 127.0.0.1:12345), with --num-processes and --process-id")
@@ -103,19 +108,33 @@ def run(args) -> int:
             raise ValueError(f"--gains given for {sorted(unused)}, which --controllers does not run")
         if not args.controllers:
             raise ValueError("--controllers must name at least one controller")
+        loop = options.loop_from(args)
+        diff = options.loop_resume_problem(args.out, loop, MARKER) if args.resume else None
+        if diff:
+            raise ValueError(f"cannot resume into {args.out!r}: it was made with {diff}; nothing there was changed")
         plant, reference = options.paper_setup()
+        # designed on the nominal model; every sample runs through the loop
         controllers = {c: gains_lib.design(c, plant, reference, given.get(c)) for c in args.controllers}
-        summary = robustness.run(
-            plant, controllers, reference, args.uncertainty or Uncertainty.paper_default(), args.samples,
-            out=args.out, seed=args.seed, chunk=args.chunk, resume=args.resume, t_final=args.t_final, dt=args.dt,
-            envelope_every=args.envelope_every, gradient_for=args.gradient_for, starts=args.worst_case_starts,
-            steps=args.worst_case_steps, vertices=args.worst_case_vertices, learning_rate=args.learning_rate,
-            sensitivity_batch=args.sensitivity_batch, progress=not args.quiet,
-        )  # fmt: skip
+        undo = options.record_loop(args.out, loop, MARKER) if jax.process_index() == 0 else None
+        try:
+            summary = robustness.run(
+                loop.apply(plant), controllers, reference, args.uncertainty or Uncertainty.paper_default(),
+                args.samples, out=args.out, seed=args.seed, chunk=args.chunk, resume=args.resume,
+                t_final=args.t_final, dt=args.dt, envelope_every=args.envelope_every, gradient_for=args.gradient_for,
+                starts=args.worst_case_starts, steps=args.worst_case_steps, vertices=args.worst_case_vertices,
+                learning_rate=args.learning_rate, sensitivity_batch=args.sensitivity_batch, progress=not args.quiet,
+                **loop.options,
+            )  # fmt: skip
+        except (ValueError, TypeError):
+            if undo:
+                undo()
+            raise
     except (ValueError, TypeError) as exc:
         print(f"jaxhydro montecarlo: {exc}", file=sys.stderr)
         return 2
     if jax.process_index() == 0:
+        options.add_loop_entry(f"{args.out}/summary.json", loop)
         print(robustness.table(summary))
-        print(f"written to {args.out}/ (summary.json, samples.csv, chunks/, figures)")
+        print(f"written to {args.out}/ (summary.json, samples.csv, chunks/, figures"
+              + (", loop.json)" if not loop.ideal else ")"))
     return 0

@@ -19,8 +19,11 @@ DESCRIPTION = (
     "Gradient-based gain tuning through the closed loop: adam on a robust cost (CVaR over a batch of sampled "
     "plants of tracking error, effort, saturation, pressure, TV(U) and the sampled-loop margin), with rejection "
     "of non-finite or jumping steps, checkpoints and resume; then a held-out Monte Carlo of the start and the "
-    "tuned gains. Writes OUT/gains.json (what --gains reads), OUT/report.json, OUT/history.json, figures."
+    "tuned gains. Writes OUT/gains.json (what --gains reads), OUT/report.json, OUT/history.json, figures. On a real "
+    "loop (--loop and its flags) the training, the held-out evaluation and the baselines all run through it, and "
+    "OUT/loop.json records it."
 )
+MARKER = "checkpoint.json"  # what a started tuning leaves in its folder
 
 
 def _add_cost(t) -> None:
@@ -100,6 +103,7 @@ def add_parser(sub) -> None:
     t.add_argument("--baselines", type=options.baselines, default=[],
                    help="also run derivative-free baselines on the same cost and budget: cma-es,nelder-mead "
                    "(needs the tune extra: cma, scipy)")  # fmt: skip
+    options.add_loop(t)
     options.add_quiet(t)
     t.set_defaults(func=run)
 
@@ -132,20 +136,32 @@ def run(args) -> int:
 
     try:
         _check(args)
+        loop = options.loop_from(args)
+        diff = options.loop_resume_problem(args.out, loop, MARKER) if args.resume else None
+        if diff:
+            raise ValueError(f"--resume: {args.out!r} was made with {diff} (start a new --out or drop --resume)")
         plant, reference = options.paper_setup()
+        plant = loop.apply(plant)
         cost = tuning.Cost(reduce=args.reduce, alpha=args.alpha, smoothing=args.smoothing, margin_cap=args.margin_cap,
                            pressure_cap=args.pressure_cap, roughness=args.roughness, pole_cap=args.pole_cap,
                            chattering_gradient=args.chattering_gradient)  # fmt: skip
-        report = tuning.run(plant, args.controller, reference, args.uncertainty or Uncertainty.paper_default(),
-                            args.out, steps=args.steps, batch=args.batch, holdout=args.holdout, seed=args.seed,
-                            learning_rate=args.learning_rate, t_final=args.t_final, init=args.gains,
-                            resume=args.resume, progress=not args.quiet, cost=cost,
-                            fresh_samples=not args.fixed_batch, tune_c3=args.tune_c3, method=args.method,
-                            vertices=args.vertices, max_step=args.max_step, schedule=args.schedule, tail=args.tail,
-                            max_start_failures=args.max_start_failures,
-                            baseline_methods=args.baselines)  # fmt: skip
+        undo = options.record_loop(args.out, loop, MARKER)
+        try:
+            report = tuning.run(plant, args.controller, reference, args.uncertainty or Uncertainty.paper_default(),
+                                args.out, steps=args.steps, batch=args.batch, holdout=args.holdout, seed=args.seed,
+                                learning_rate=args.learning_rate, t_final=args.t_final, init=args.gains,
+                                resume=args.resume, progress=not args.quiet, cost=cost,
+                                fresh_samples=not args.fixed_batch, tune_c3=args.tune_c3, method=args.method,
+                                vertices=args.vertices, max_step=args.max_step, schedule=args.schedule, tail=args.tail,
+                                max_start_failures=args.max_start_failures,
+                                baseline_methods=args.baselines, **loop.options)  # fmt: skip
+        except (ValueError, TypeError):
+            if undo:
+                undo()
+            raise
     except (ValueError, TypeError) as exc:
         print(f"jaxhydro tune: {exc}", file=sys.stderr)
         return 2
+    options.add_loop_entry(f"{args.out}/report.json", loop)
     _print_report(report, args.out)
     return 0

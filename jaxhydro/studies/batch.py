@@ -85,7 +85,7 @@ class SampleRollout(eqx.Module):
 
     @classmethod
     def build(cls, plant, controller, reference, uncertainty, t_final=3.0, dt=1e-3, *, save_every=1,
-              checkpoint=False, max_error=float(np.pi), delay=0, estimator=None, seed=0):  # fmt: skip
+              checkpoint=False, max_error=float(np.pi), delay=0, estimator=None, seed=0, pressure_limit=1.0):  # fmt: skip
         """Check the settings (before anything compiles) and fix the static parts (`delay`,
         `estimator`: as in `jaxhydro.simulate`; sample i's sensor noise from
         fold_in(key(seed), i)). The RK4 steps per period resolve the fastest valve the
@@ -97,6 +97,7 @@ class SampleRollout(eqx.Module):
         cfg, _, x0, max_error = _prepare(
             plant, controller, reference, t_final, dt, save_every=save_every, checkpoint=checkpoint,
             max_error=max_error, kernel="reference", delay=delay, substeps=substeps_for(fastest.valve, dt),
+            pressure_limit=pressure_limit,
         )  # fmt: skip
         feedback = Feedback.of(plant, estimator, jax.random.fold_in(jax.random.key(seed), 0x5E45))
         probes = [{k: (lo if i == 0 else hi) for k, (lo, hi) in support.items()} for i in (0, 1)]

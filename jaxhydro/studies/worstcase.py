@@ -58,7 +58,7 @@ def use_segments(n_steps: int, batch: int | None = None) -> bool:
 
 def gradient_rollout(plant, controller, reference, uncertainty, t_final=3.0, dt=1e-3,
                      checkpoint: bool | None = None, batch: int | None = None, delay: int = 0, estimator=None,
-                     seed: int = 0) -> SampleRollout:  # fmt: skip
+                     seed: int = 0, pressure_limit: float = 1.0) -> SampleRollout:  # fmt: skip
     """A sample's closed loop for gradients, nothing saved along the way.
 
     Reverse mode keeps each step's carry and its RK4 stages' jerks
@@ -81,6 +81,7 @@ def gradient_rollout(plant, controller, reference, uncertainty, t_final=3.0, dt=
         delay: control periods between a measurement and its command (`jaxhydro.simulate`).
         estimator: what the controller sees of the plant's sensors (`jaxhydro.simulate`).
         seed: the sensors' noise seed (`SampleRollout.build`).
+        pressure_limit: a run stops where |P_L| > pressure_limit x Ps (`jaxhydro.simulate`).
 
     Returns:
         A `jaxhydro.studies.batch.SampleRollout`.
@@ -89,7 +90,8 @@ def gradient_rollout(plant, controller, reference, uncertainty, t_final=3.0, dt=
     if checkpoint is None:
         checkpoint = use_segments(n_steps, batch)
     return SampleRollout.build(plant, controller, reference, uncertainty, t_final, dt, save_every=n_steps,
-                               checkpoint=checkpoint, delay=delay, estimator=estimator, seed=seed)  # fmt: skip
+                               checkpoint=checkpoint, delay=delay, estimator=estimator, seed=seed,
+                               pressure_limit=pressure_limit)  # fmt: skip
 
 
 @eqx.filter_jit

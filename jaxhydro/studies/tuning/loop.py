@@ -180,7 +180,7 @@ def _build(plant, reference, uncertainty, gains0, cost, run: dict, estimator=Non
     batch, vertices, seed = run["batch"], run["vertices"], run["seed"]
     objective = make_objective(plant, gains0, reference, uncertainty, run["t_final"], run["dt"], cost,
                                batch=batch + vertices, delay=run.get("delay", 0), estimator=estimator,
-                               seed=seed)  # fmt: skip
+                               seed=seed, pressure_limit=run.get("pressure_limit", 1.0))  # fmt: skip
     eval_draws = evaluation_draws(uncertainty, plant, seed, run["eval_batch"], run["eval_vertices"])
     fixed = training_draws(uncertainty, plant, seed, batch, vertices=vertices)
     tail = run["tail"] if 0 < run["tail"] < _size(fixed) else 0  # a tail of the whole batch is the plain gradient
@@ -293,7 +293,8 @@ def tune(plant, controller: str, reference, uncertainty, *, method: str | None =
          batch=DEFAULT_GRADIENT_BATCH, fresh_samples=True, seed=0, t_final=3.0, dt=1e-3, init: dict | None = None,
          tune_c3=False, schedule=0, cost: Cost | None = None, vertices=0, eval_vertices=None, eval_every=10,
          eval_batch=None, tail=0, max_start_failures=DEFAULT_MAX_START_FAILURES, checkpoint_every=10, out=None,
-         resume=False, progress=True, log=print, delay=0, estimator=None, **options) -> TuneResult:  # fmt: skip
+         resume=False, progress=True, log=print, delay=0, estimator=None, pressure_limit=1.0,
+         **options) -> TuneResult:  # fmt: skip
     """Tune a controller's gains on `plant` (the nominal) against `uncertainty`.
 
     Each step hands the batch cost's gradient to the optimiser (`Adam`, `LBFGS`, `Optax`,
@@ -338,6 +339,9 @@ def tune(plant, controller: str, reference, uncertainty, *, method: str | None =
             the uncertainty may vary them (e.g. omega_v): the gains are tuned robust to them.
         estimator: what the controller sees of the plant's sensors (`jaxhydro.simulate`);
             the batch's i-th plant draws the noise of index i.
+        pressure_limit: the training runs stop where |P_L| > pressure_limit x Ps (>= 1; inf:
+            never, the cost's pressure term steers the gains instead: a stopped run's flat
+            failure cost has no gradient). The evaluations stop at the supply pressure.
         **options: settings of `method`'s class (`Adam`: learning_rate, clip, ...; `LBFGS`:
             max_step, max_backtracks, ...); the other class's are ignored.
 
@@ -352,7 +356,8 @@ def tune(plant, controller: str, reference, uncertainty, *, method: str | None =
                         dt=float(dt), schedule=schedule, tune_c3=tune_c3, tail=tail,
                         eval_batch=batch if eval_batch is None else eval_batch,
                         eval_vertices=(64 if vertices else 0) if eval_vertices is None else eval_vertices,
-                        eval_every=eval_every, **({"delay": delay} if delay else {}))  # fmt: skip
+                        eval_every=eval_every, **({"delay": delay} if delay else {}),
+                        **({"pressure_limit": float(pressure_limit)} if pressure_limit != 1.0 else {}))  # fmt: skip
     gains0 = initial_gains(controller, plant, reference, init, tune_c3, schedule, t_final)
     settings = _settings(plant, controller, reference, uncertainty, optimiser, gains0, cost, estimator, **run)
     like = dict(gains=gains0, state=optimiser.init(gains0), best=gains0)

@@ -133,7 +133,7 @@ class Objective(eqx.Module):
 
 def make_objective(plant, gains, reference, uncertainty, t_final=3.0, dt=1e-3, cost: Cost | None = None,
                    devices=None, checkpoint: bool | None = None, batch: int | None = None, delay: int = 0,
-                   estimator=None, seed: int = 0) -> Objective:  # fmt: skip
+                   estimator=None, seed: int = 0, pressure_limit: float = 1.0) -> Objective:  # fmt: skip
     """The batch cost `objective(gains, draws) -> (cost, aux)` that `tune` minimises.
 
     Arguments:
@@ -152,12 +152,15 @@ def make_objective(plant, gains, reference, uncertainty, t_final=3.0, dt=1e-3, c
         delay: control periods between a measurement and its command (`jaxhydro.simulate`).
         estimator: what the controller sees of the plant's sensors (`jaxhydro.simulate`).
         seed: the sensors' noise seed: the batch's i-th plant draws the noise of index i.
+        pressure_limit: a run stops where |P_L| > pressure_limit x Ps (`jaxhydro.simulate`);
+            beyond 1 (inf: never), a run past the supply is not a failure with a flat cost but
+            goes on, and the cost's pressure term steers the gains away from it.
 
     Returns:
         The `Objective`.
     """
     ro = gradient_rollout(plant, gains.design(plant, reference), reference, uncertainty, t_final, dt, checkpoint, batch,
-                          delay=delay, estimator=estimator, seed=seed)  # fmt: skip
+                          delay=delay, estimator=estimator, seed=seed, pressure_limit=pressure_limit)  # fmt: skip
     return Objective(ro, reference, plant, _Values(_Hashable(uncertainty), plant), cost if cost is not None else Cost(),
                      float(t_final), jnp.linspace(0.0, t_final, 61),
                      Mesh(np.array(devices or jax.local_devices()), ("batch",)))  # fmt: skip
