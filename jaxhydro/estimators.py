@@ -69,6 +69,21 @@ def _join(thm, thm_d, thm_dd) -> Float[Array, " 3n"]:
     return jnp.stack([thm, thm_d, thm_dd], axis=-1).reshape(-1)
 
 
+def lowpass_alpha(cutoff, dt):
+    """The coefficient alpha = 1 - exp(-2 pi f_c dt) of a discrete first-order low-pass
+    y_k = y_(k-1) + alpha (u_k - y_(k-1)): the exact discretisation of 1 / (1 + s / (2 pi f_c))
+    for an input held over each period (alpha = 1 for f_c = inf: no filter).
+
+    Arguments:
+        cutoff: f_c, Hz.
+        dt: the sample period, s.
+
+    Returns:
+        alpha, the shape of `cutoff`.
+    """
+    return -jnp.expm1(-2 * jnp.pi * cutoff * dt)
+
+
 class AbstractEstimator(eqx.Module):
     """The base class of a state estimator: a subclass implements `init` and `step`."""
 
@@ -175,7 +190,7 @@ class FilteredDifference(AbstractEstimator):
         Returns:
             alpha, the shape of `cutoff`.
         """
-        return -jnp.expm1(-2 * jnp.pi * self.cutoff * dt)
+        return lowpass_alpha(self.cutoff, dt)
 
     def lag(self, dt) -> Float[Array, "*n"]:
         """T, the low-frequency delay of the velocity estimate (that of thm'' is 2 T), s.
@@ -454,7 +469,7 @@ class PressureObserver(AbstractEstimator):
         Returns:
             alpha, the shape of `cutoff`.
         """
-        return -jnp.expm1(-2 * jnp.pi * self.cutoff * dt)
+        return lowpass_alpha(self.cutoff, dt)
 
     def acceleration(self, thm, thm_d, p_load) -> Float[Array, " n"]:
         """The motor accelerations the model gives for (thm, thm', P_L), unfiltered.

@@ -233,20 +233,22 @@ def simulate(
         ValueError: a setting out of range, or a reference beyond the actuators' capacity.
         TypeError: an argument of the wrong kind.
     """
+    feedback = _feedback(plant, estimator, key, mode)  # before anything compiles (the capacity check)
     cfg, spec, x0, max_error = _prepare(
         plant, controller, reference, t_final, dt, substeps=substeps, mode=mode, x0=x0, save_every=save_every,
         solver=solver, rtol=rtol, atol=atol, max_error=max_error, checkpoint=checkpoint,
         max_solver_steps=max_solver_steps, kernel=kernel, check_capacity=check_capacity, delay=delay,
         pressure_limit=pressure_limit,
     )  # fmt: skip
-    feedback = _feedback(plant, estimator, key, cfg)
     return run_prepared(plant, controller, reference, x0, max_error, cfg, spec, feedback)
 
 
-def _feedback(plant, estimator, key, cfg) -> Feedback | None:
+def _feedback(plant, estimator, key, mode) -> Feedback | None:
     """The loop's `Feedback` (None for the exact state), refused outside the sampled mode."""
+    if not isinstance(plant, AbstractPlant):
+        return None  # `_prepare` names the argument
     feedback = Feedback.of(plant, estimator, key)
-    if feedback is not None and cfg.mode != "sampled":
+    if feedback is not None and mode != "sampled":
         raise ValueError("sensors and estimators need mode='sampled' (they act at the control samples)")
     return feedback
 
@@ -268,8 +270,8 @@ def compile_ahead(runs, workers: int | None = None) -> None:
             call = inspect.signature(simulate).bind(plant, controller, reference, **kw)
             call.apply_defaults()  # simulate's defaults, as the call that follows takes them
             estimator, key = call.arguments.pop("estimator"), call.arguments.pop("key")
+            feedback = _feedback(plant, estimator, key, call.arguments["mode"])
             cfg, spec, x0, max_error = _prepare(*call.args, **call.kwargs)
-            feedback = _feedback(plant, estimator, key, cfg)
             program = simulate_fast if spec is not None and cfg.mode == "sampled" else simulate_reference
             yield program.lower(plant, controller, reference, x0, max_error, feedback, cfg, spec)
 
@@ -374,8 +376,8 @@ def simulate_batch(plants: Plant, controller, reference, t_final: float = 3.0, d
     first = jax.tree_util.tree_map(lambda a: a[0], plants)
     check_capacity = kw.pop("check_capacity", True)
     estimator, key = kw.pop("estimator", None), kw.pop("key", None)
+    feedback = _feedback(first, estimator, key, kw.get("mode", "sampled"))
     cfg, spec, x0, max_error = _prepare(first, controller, reference, t_final, dt, **kw)
-    feedback = _feedback(first, estimator, key, cfg)
     if check_capacity:  # a batch is a study: samples beyond their actuators are reported, not refused
         capacity.warn_batch(plants, reference, cfg.n_steps * cfg.dt)
     if spec is not None:  # structural zeros: those of every sample
