@@ -142,7 +142,7 @@ def forward_equivalents(rollouts: dict, ratio: float) -> float:
 
 
 def compare(plant, reference, uncertainty, res, *, batch, seed, t_final, dt, cost, vertices, methods, out,
-            log=print, delay=0, estimator=None) -> dict:  # fmt: skip
+            log=print, delay=0, estimator=None, pressure_limit=1.0) -> dict:  # fmt: skip
     """The baselines on the tuner's fixed training batch with the gradient run's budget.
 
     The budget is what the gradient run spent (`TuneResult.rollouts`) in forward-rollout
@@ -165,13 +165,14 @@ def compare(plant, reference, uncertainty, res, *, batch, seed, t_final, dt, cos
         log: where messages go.
         delay: control periods between a measurement and its command (`tune`'s).
         estimator: what the controller sees of the plant's sensors (`tune`'s).
+        pressure_limit: where the training runs stop on pressure (`tune`'s).
 
     Returns:
         ratio, budget_rollouts, the gradient's best cost, and per method its result
         without the curve.
     """
     objective = make_objective(plant, res.start, reference, uncertainty, t_final, dt, cost, batch=batch + vertices,
-                               delay=delay, estimator=estimator, seed=seed)  # fmt: skip
+                               delay=delay, estimator=estimator, seed=seed, pressure_limit=pressure_limit)  # fmt: skip
     draws = training_draws(uncertainty, plant, seed, batch, vertices=vertices)
     tail = next((h["tail"] for h in res.history if "tail" in h), 0)
     ratio = gradient_cost_ratio(objective, res.start, draws, tail=tail)

@@ -81,7 +81,7 @@ def run(plant, controller, reference, uncertainty, out, *, steps=200, batch=DEFA
     if baseline_methods:
         report["baselines"] = compare(plant, reference, uncertainty, res, batch=batch, seed=seed, t_final=t_final,
                                       dt=dt, cost=kw.get("cost"), vertices=vertices, methods=baseline_methods,
-                                      out=out, log=log, **loop)  # fmt: skip
+                                      out=out, log=log, pressure_limit=kw.get("pressure_limit", 1.0), **loop)  # fmt: skip
         for m, r in report["baselines"].items():
             if isinstance(r, dict) and "gains" in r:
                 candidates[m] = initial_gains(controller, plant, reference, r["gains"])
