@@ -305,7 +305,7 @@ def test_the_fast_loops_differentiated_form_equals_its_run_form():
     batch = jax.tree.map(lambda *a: jnp.stack(a), *plants)
 
     def run(one_loop):
-        loop = lambda p: fast._rollout(p, pismc, REF, x0, max_error, cfg=cfg, spec=spec, one_loop=one_loop)
+        loop = lambda p: fast._rollout(p, pismc, REF, x0, max_error, None, cfg=cfg, spec=spec, one_loop=one_loop)
         return jax.jit(jax.vmap(loop))(batch)
 
     a, b = run(False), run(True)

@@ -46,7 +46,7 @@ def test_cells_equal_single_simulate_runs(small_map, ref, pismc):
     assert m.bandwidths_hz.tolist() == BANDWIDTHS and m.delays.tolist() == DELAYS
     substeps = jh.valve.substeps_for(jh.SecondOrderValve(2 * np.pi * max(BANDWIDTHS), 0.7), DT)
     assert m.settings["substeps"] == substeps == 3
-    for (d, delay), (b, bw) in itertools.product(enumerate(DELAYS), enumerate(BANDWIDTHS)):
+    for (d, delay), (b, bw) in itertools.product(list(enumerate(DELAYS))[1:], enumerate(BANDWIDTHS)):  # one compile
         plant = jh.default_plant(PAYLOADS[0], valve=jh.SecondOrderValve(2 * np.pi * bw, 0.7))
         one = jh.simulate(plant, pismc, ref, T_FINAL, DT, substeps=substeps, delay=delay)
         assert m.status[0, d, b, 0] == int(one.status)

@@ -455,15 +455,14 @@ def test_a_batch_warns_of_its_plants_beyond_the_actuators(pismc):
 
 def test_a_delayed_loop_applies_the_command_of_delay_periods_ago(plant10, pismc):
     """delay=d: the command applied over [t_k, t_k+1) is the one computed at t_(k-d), zero
-    before. The fast kernel, the reference path and the NumPy baseline (an independent
-    implementation of the same loop) agree; delay=0 is the undelayed loop exactly."""
+    before. The fast kernel and the NumPy baseline (an independent implementation of the
+    same loop) agree; delay=0 is the undelayed loop exactly."""
     from benchmarks import numpy_model
 
     t = T_SHORT  # the horizon of the file's other short runs: their programs serve here too
     plain, none = (jh.simulate(plant10, pismc, REF, t_final=t, **kw) for kw in ({}, dict(delay=0)))
     np.testing.assert_array_equal(plain.x, none.x)
-    fast, ref = (jh.simulate(plant10, pismc, REF, t_final=t, delay=2, kernel=k) for k in ("fast", "reference"))
-    np.testing.assert_allclose(fast.x, ref.x, rtol=0, atol=1e-11 * float(jnp.abs(ref.x).max()))
+    fast = jh.simulate(plant10, pismc, REF, t_final=t, delay=2)  # the reference path: tests/test_real_loop.py
     np.testing.assert_array_equal(fast.u[:2], 0.0)  # nothing computed yet reaches the valve
     # the NumPy loop is slow: its first 0.1 s (two periods' delay drives joint 1's load pressure
     # to the supply within 0.2 s, where the rollout stops and freezes the run)

@@ -72,7 +72,8 @@ def test_apply_matches_default_plant_overrides(plant0):
     expect = jh.default_plant(payload=3.0, m2=14.0, l3=0.55, beta_e=values["beta_e"], U_max=8.0, g=9.0)
     for a, b in zip(jax.tree_util.tree_leaves(built), jax.tree_util.tree_leaves(expect)):
         np.testing.assert_allclose(a, b, rtol=1e-15)
-    for name in parameters.PARAMETERS:  # nominal values put back change nothing
+    ideal_loop = [n for n, p in parameters.PARAMETERS.items() if p.kind not in parameters.PER_JOINT_KINDS[1:]]
+    for name in ideal_loop:  # nominal values put back change nothing (the real loop's: tests/test_real_loop.py)
         same = parameters.apply(plant0, {name: parameters.nominal(plant0, name)})
         for a, b in zip(jax.tree_util.tree_leaves(same), jax.tree_util.tree_leaves(plant0)):
             np.testing.assert_allclose(a, b, rtol=1e-15)

@@ -273,7 +273,7 @@ class Uncertainty:
             if not isinstance(d, Distribution):
                 raise TypeError(f"uncertainty[{name!r}] must be a Uniform, Normal or LogNormal, got {d!r}")
             if d.per_joint and not p.per_joint:
-                raise ValueError(f"uncertainty[{name!r}]: per_joint applies to actuator symbols only, not {name!r}")
+                raise ValueError(f"uncertainty[{name!r}]: per_joint applies to actuator symbols and the real loop's (valve, friction, sensors) only, not {name!r}")
         self.dists = dict(sorted(dists.items()))
 
     @classmethod
