@@ -39,6 +39,13 @@ def _add_cost(t) -> None:
                    help="peak |P_L| / Ps above which the cost is penalised, in (0, 1]: a sample beyond Ps fails, "
                    "and a lower cap keeps a pressure reserve for heavier loads and weaker supply than the "
                    "tuning box holds (default: %(default)s)")  # fmt: skip
+    t.add_argument("--pressure-weight", type=options.number(lo=0.0, name="weight"), default=100.0,
+                   help="the weight of the pressure term sum_j relu(peak |P_L| / Ps - cap)^2, >= 0 "
+                   "(default: %(default)s)")  # fmt: skip
+    t.add_argument("--pressure-limit", type=options.number(lo=1.0, allow_inf=True, name="limit"), default=1.0,
+                   help="the training runs stop where |P_L| > this x Ps, >= 1; inf: never, the pressure term "
+                   "steers the gains instead (a stopped run's flat failure cost has no gradient); the held-out "
+                   "evaluation always stops at Ps (default: %(default)s)")  # fmt: skip
     t.add_argument("--smoothing", type=fraction_below_one, default=0.0,
                    help="smooth CVaR's kinks over this fraction of its value, in [0, 1) (Rockafellar-Uryasev with "
                    "a softplus hinge; 0: the exact mean of the worst alpha; the reports always use the exact one) "
@@ -144,7 +151,7 @@ def run(args) -> int:
         plant = loop.apply(plant)
         cost = tuning.Cost(reduce=args.reduce, alpha=args.alpha, smoothing=args.smoothing, margin_cap=args.margin_cap,
                            pressure_cap=args.pressure_cap, roughness=args.roughness, pole_cap=args.pole_cap,
-                           chattering_gradient=args.chattering_gradient)  # fmt: skip
+                           chattering_gradient=args.chattering_gradient, pressure=args.pressure_weight)  # fmt: skip
         undo = options.record_loop(args.out, loop, MARKER)
         try:
             report = tuning.run(plant, args.controller, reference, args.uncertainty or Uncertainty.paper_default(),
@@ -153,7 +160,7 @@ def run(args) -> int:
                                 resume=args.resume, progress=not args.quiet, cost=cost,
                                 fresh_samples=not args.fixed_batch, tune_c3=args.tune_c3, method=args.method,
                                 vertices=args.vertices, max_step=args.max_step, schedule=args.schedule, tail=args.tail,
-                                max_start_failures=args.max_start_failures,
+                                max_start_failures=args.max_start_failures, pressure_limit=args.pressure_limit,
                                 baseline_methods=args.baselines, **loop.options)  # fmt: skip
         except (ValueError, TypeError):
             if undo:
