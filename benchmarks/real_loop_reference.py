@@ -29,7 +29,8 @@ kept as they are. Schema:
     substeps {"1": run, "2": run, ...}, converged_max_error_mrad, converged_at_substeps
     (the smallest count whose run and every finer one agree with the finest run within
     0.5 % on every joint; null if only the finest run itself does), finest_substeps,
-    converged_max_pl_over_ps, converged_first_overpressure_s.
+    converged_max_pl_over_ps, converged_first_overpressure_s (the finest run's),
+    relative_change_last_doubling (largest over the joints).
   run: max_error_mrad (N,) max |q - q_ref| over all samples of the 3 s (over the finite
     ones where the run went non-finite), t_of_max_error_s (N,), max_pl_over_ps (N,),
     first_overpressure_s (first sample with |P_L| > Ps on any joint, null if none),
@@ -48,9 +49,11 @@ kept as they are. Schema:
   overpressure_onset: delay2_10kg and delay2_fill_first_10kg over 0.4 s at substeps 1-16:
     the largest |P_L| / Ps per joint in 0.15-0.25 s (where jaxhydro's delay-2 rollout
     stops), its time, and the first sample over Ps.
-  friction_check[]: for the case's friction and a strong one, the third-order plant with friction (`NumpyPlant.rhs_opening`) against
-    the physical form (`NumpyPlant.physical_rhs`: thm, thm', P_L) from the same state
-    under the same open-loop spool opening, both by scipy's DOP853 at rtol 1e-11.
+  friction_check[]: for the case's friction and a strong one, the third-order plant with
+    friction (`NumpyPlant.rhs_opening`) against the physical form
+    (`NumpyPlant.physical_rhs`: thm, thm', P_L) from the same state under the same
+    open-loop spool opening, both by scipy's DOP853 at rtol 1e-11; and the plant without
+    friction against the same physical form (the size of friction's effect).
 """
 
 from __future__ import annotations

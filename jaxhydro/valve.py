@@ -190,8 +190,8 @@ class SecondOrderValve(AbstractValve):
 
 VALVES = {"ideal": IdealValve, "first-order": FirstOrderValve, "second-order": SecondOrderValve}
 
-# RK4's error on the spool's modes falls below 0.1 % of the tracking error once
-# omega_v * h <= 0.125 (h the RK4 step; benchmarks/real_loop_reference.py's convergence study)
+# with omega_v * h <= 0.125 (h the RK4 step) the max tracking error is within 0.5 % of its
+# converged value on the cases of benchmarks/real_loop_reference.py (80-300 Hz valves)
 MAX_STEP_PHASE = 0.125
 
 

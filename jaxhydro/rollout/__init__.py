@@ -194,7 +194,8 @@ def simulate(
         substeps: RK4 steps per control period (sampled mode). Default: 1 for the paper's
             static valve; for a valve with dynamics enough that the step resolves the spool
             (omega_v * dt / substeps <= 0.125, `jaxhydro.valve.substeps_for`), where the
-            result is converged to about 0.1 %.
+            max tracking error is within 0.5 % of its converged value. A loop
+            that chatters (e.g. a delay near the stability edge) may need more: check by doubling.
         mode: "sampled" (the loop a real controller runs) or "continuous" (the law
             evaluated continuously, an adaptive diffrax solver; to check the sampled loop).
         x0: initial motor state (3N,), default the reference's Xd(0).
