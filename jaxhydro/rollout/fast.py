@@ -229,6 +229,25 @@ def _batched_tangents(primals, tangents):
     return _map(scale, tangents)
 
 
+def _start(kern, plant, controller, reference, x0, feedback, cfg):
+    """The loop's carry at the first sample: the state tuple (the plant's, then the spools at
+    rest and closed), the controller's and the feedback's state, the bookkeeping and a blank
+    record, batched wherever the arguments are (`utils.batched_like`)."""
+    n, dtype = kern.n_joints, x0.dtype
+    ng = jnp.stack([c.ng for c in kern.joints])
+    x = tuple(x0[i] for i in range(3 * n))
+    if isinstance(kern, SpoolKernel):
+        x = x + kern.initial_spools(x0[0])
+    z = jnp.zeros((), dtype)
+    p_l0 = jnp.stack(kern.terms(x)[3]) if feedback is not None else None
+    loop = fb.start(feedback, plant, x0, ng * x0[0::3], p_l0, jnp.asarray(cfg.dt, dtype), ng, cfg.delay, n, z)
+    cstate = (controller.init(z, x0, reference), *loop)
+    t_final = cfg.n_steps * jnp.asarray(cfg.dt, dtype)
+    carry = (x, cstate, jnp.asarray(Status.FINISHED), t_final, Acc.zeros(jnp.stack(kern.split(x)[0])))
+    blank = (z, (z,) * (3 * n), (z,) * n, (z,) * n, (z,) * n, jnp.zeros(n, dtype), (z,) * n)  # a record
+    return batched_like(carry + (blank,), (plant, controller, reference, x0))
+
+
 def _rollout(plant, controller, reference, x0, max_error, feedback, *, cfg, spec, one_loop) -> SimResult:
     """`simulate_fast` in one form: the RK4 stages in one loop (`one_loop`) or the first peeled."""
     dtype = x0.dtype
@@ -309,17 +328,7 @@ def _rollout(plant, controller, reference, x0, max_error, feedback, *, cfg, spec
     # Otherwise (save_every near n_steps) it is observed after the scan.
     final_in_loop = (cfg.save_every - 1) * 100 <= cfg.n_steps
     n_blocks = cfg.n_steps // cfg.save_every + final_in_loop
-    x = tuple(x0[i] for i in range(3 * n))
-    if isinstance(kern, SpoolKernel):  # the spools at rest and closed
-        x = x + kern.initial_spools(x0[0])
-    z = jnp.zeros((), dtype)
-    q0 = jnp.stack(ng) * x0[0::3]
-    p_l0 = jnp.stack(kern.terms(x)[3]) if feedback is not None else None
-    cstate = (controller.init(z, x0, reference), *fb.start(feedback, plant, x0, q0, p_l0, dt, jnp.stack(ng), cfg.delay, n, z))
-    t_final = cfg.n_steps * dt
-    carry = (x, cstate, jnp.asarray(Status.FINISHED), t_final, Acc.zeros(jnp.stack(kern.split(x)[0])))
-    blank = (z, (z,) * (3 * n), (z,) * n, (z,) * n, (z,) * n, jnp.zeros(n, dtype), (z,) * n)  # a record
-    carry = batched_like(carry + (blank,), (plant, controller, reference, x0))
+    carry = _start(kern, plant, controller, reference, x0, feedback, cfg)
     carry, records = jax.lax.scan(block, carry, jnp.arange(n_blocks) * cfg.save_every)
     x, cstate, status, t_stop, acc, _ = carry
     if not final_in_loop:
