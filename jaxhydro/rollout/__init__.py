@@ -116,6 +116,8 @@ def _check_config(t_final, dt, substeps, mode, save_every, max_error, delay=0, v
         raise ValueError(f"max_error must be > 0 rad, got {max_error!r}")
     if not isinstance(delay, (int, np.integer)) or isinstance(delay, bool) or delay < 0:
         raise ValueError(f"delay must be a whole number of control periods >= 0, got {delay!r}")
+    if delay >= n_steps:
+        raise ValueError(f"delay ({delay} control periods) must be less than the run's {n_steps} periods")
     if delay and mode != "sampled":
         raise ValueError(f"delay={delay} needs mode='sampled' (a delay is counted in control periods)")
     if not (isinstance(pressure_limit, (int, float, np.integer, np.floating)) and pressure_limit >= 1.0):

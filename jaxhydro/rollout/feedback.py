@@ -14,6 +14,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..estimators import AbstractEstimator, ExactState
 from ..sensors import Measurement
@@ -37,7 +38,7 @@ class Feedback(eqx.Module):
         Arguments:
             plant: the plant (its `sensors`, or None).
             estimator: an estimator, or None (`ExactState`).
-            key: the noise key, or None (`jax.random.key(0)`).
+            key: the noise key (a `jax.random` key or an int seed), or None (`jax.random.key(0)`).
 
         Returns:
             A `Feedback`, or None.
@@ -47,7 +48,18 @@ class Feedback(eqx.Module):
         exact = estimator is None or type(estimator) is ExactState
         if exact and plant.sensors is None:
             return None
-        return cls(ExactState() if estimator is None else estimator, jax.random.key(0) if key is None else key)
+        return cls(ExactState() if estimator is None else estimator, _key(key))
+
+
+def _key(key):
+    """A `jax.random` key from a key (new-style or raw uint32), an int seed or None (seed 0)."""
+    if key is None or isinstance(key, (int, np.integer)) and not isinstance(key, bool):
+        return jax.random.key(0 if key is None else int(key))
+    if isinstance(key, (jax.Array, np.ndarray)) and (
+        jnp.issubdtype(key.dtype, jax.dtypes.prng_key) or (key.dtype == jnp.uint32 and key.shape[-1:] == (2,))
+    ):
+        return key
+    raise TypeError(f"key must be a jax.random key (e.g. jax.random.key(0)) or an int seed, got {key!r}")
 
 
 def start(feedback: Feedback | None, plant, x0, q0, p_l0, dt, n_g, delay: int, n_joints: int, zero):
