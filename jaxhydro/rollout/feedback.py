@@ -11,6 +11,8 @@ carries nothing and computes nothing here.
 
 from __future__ import annotations
 
+import warnings
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -46,8 +48,12 @@ class Feedback(eqx.Module):
         if estimator is not None and not isinstance(estimator, AbstractEstimator):
             raise TypeError(f"estimator must be a jaxhydro estimator (e.g. jaxhydro.FilteredDifference), got {estimator!r}")
         exact = estimator is None or type(estimator) is ExactState
-        if exact and plant.sensors is None:
-            return None
+        if exact and plant.sensors is not None and not plant.sensors.ideal:
+            warnings.warn("the plant's sensors have noise, but the controller sees the exact state "
+                          "(estimator=None or ExactState): pass an estimator (e.g. jaxhydro.PressureObserver) "
+                          "for the noise to reach the controller", stacklevel=4)  # fmt: skip
+        if exact:
+            return None  # the true state: nothing to measure
         return cls(ExactState() if estimator is None else estimator, _key(key))
 
 
