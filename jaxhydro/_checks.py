@@ -67,6 +67,13 @@ def check_nonnegative(name: str, x, unit: str = "") -> None:
     check_range(name, x, lo=0.0, unit=unit)
 
 
+def check_delay(delay) -> int:
+    """A delay in whole control periods: an int >= 0 (not a bool), else ValueError."""
+    if isinstance(delay, bool) or not isinstance(delay, (int, np.integer)) or delay < 0:
+        raise ValueError(f"delay must be a whole number of control periods >= 0, got {delay!r}")
+    return int(delay)
+
+
 def check_shape(name: str, x, shape: tuple) -> None:
     """Shapes are static even under tracing, so this check always runs."""
     got = tuple(np.shape(x))

@@ -27,6 +27,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from . import _checks
 from . import estimators as _estimators
 from .estimators import AbstractEstimator, ExactState
 from .friction import FRICTION_SYMBOLS, Friction
@@ -174,9 +175,10 @@ def _estimator(d, model, where: str = "estimator") -> AbstractEstimator:
 
 
 def _delay(d) -> int:
-    if isinstance(d, bool) or not isinstance(d, (int, np.integer)) or d < 0:
-        raise _Refused(f"delay must be a whole number of control periods >= 0, got {d!r}")
-    return int(d)
+    try:
+        return _checks.check_delay(d)
+    except ValueError as exc:
+        raise _Refused(str(exc)) from None
 
 
 def _is_zero(*arrays) -> bool:
@@ -347,9 +349,7 @@ class Loop:
             ValueError: traced parameters, or a part of a class the loop file cannot name
                 (your own valve or estimator).
         """
-        from ._checks import is_concrete
-
-        if not is_concrete((self.valve, self.friction, self.sensors, self.estimator)):
+        if not _checks.is_concrete((self.valve, self.friction, self.sensors, self.estimator)):
             raise ValueError("a loop with traced parameters has no JSON form: call to_dict outside jit/vmap/grad")
         out = {}
         if self.valve is not None:

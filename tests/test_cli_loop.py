@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+from test_cli import _refused  # the command line's one-line refusal, as test_cli checks it
 
 import jaxhydro as jh
 from jaxhydro import cli
@@ -24,18 +25,6 @@ def _no_side_effects(monkeypatch):
     """cli.main sets XLA_FLAGS and JAX's persistent cache when they are unset: not here."""
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
     monkeypatch.setenv("JAXHYDRO_XLA_CACHE", "0")
-
-
-def _refused(argv, capsys) -> str:
-    """Run the command line, which must refuse `argv` with exit status 2 and one line on stderr."""
-    try:
-        code = cli.main(argv)
-    except SystemExit as exc:
-        code = exc.code
-    err = capsys.readouterr().err
-    assert code == 2, err
-    assert err.count("\n") == 1 and err.endswith("\n"), err
-    return err
 
 
 def _file(tmp_path, name, content) -> str:

@@ -172,6 +172,10 @@ class PlantKernel:
         """The state tuple (or Xdot's) from its three components per joint: `split`'s inverse."""
         return tuple(a for joint in zip(thm, thm_d, thm_dd) for a in joint)
 
+    def initial_spools(self, like):
+        """The valves' states at the start: none (the static valve; `SpoolKernel` has some)."""
+        return ()
+
     def name_jerks(self, k, name):
         """Xdot's tuple with `name` applied to each motor jerk (what a rematerialised RK4
         step keeps, `rollout.fast`)."""
@@ -327,7 +331,7 @@ class SpoolKernel:
 
     def initial_spools(self, like):
         """The spools at rest, u_v(0) = u_v'(0) = 0: the tail of the state tuple."""
-        return tuple(jnp.zeros_like(like) for _ in range(self.valves[0].n_states * self.n_joints))
+        return tuple(a for v in self.valves for a in v.initial_state(like))
 
     def xdot(self, y, u, terms):
         """The plant's and the spools' rates under the held (saturated) command u."""

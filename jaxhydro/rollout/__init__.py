@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import capacity
+from .. import _checks, capacity
 from .._compat import unwrap_jit
 from ..controller import AbstractController
 from ..kernels.arm import ArmSpec
@@ -114,8 +114,7 @@ def _check_config(t_final, dt, substeps, mode, save_every, max_error, delay=0, v
         )
     if not max_error > 0:
         raise ValueError(f"max_error must be > 0 rad, got {max_error!r}")
-    if not isinstance(delay, (int, np.integer)) or isinstance(delay, bool) or delay < 0:
-        raise ValueError(f"delay must be a whole number of control periods >= 0, got {delay!r}")
+    _checks.check_delay(delay)
     if delay >= n_steps:
         raise ValueError(f"delay ({delay} control periods) must be less than the run's {n_steps} periods")
     if delay and mode != "sampled":

@@ -235,9 +235,7 @@ def _start(kern, plant, controller, reference, x0, feedback, cfg):
     record, batched wherever the arguments are (`utils.batched_like`)."""
     n, dtype = kern.n_joints, x0.dtype
     ng = jnp.stack([c.ng for c in kern.joints])
-    x = tuple(x0[i] for i in range(3 * n))
-    if isinstance(kern, SpoolKernel):
-        x = x + kern.initial_spools(x0[0])
+    x = tuple(x0[i] for i in range(3 * n)) + kern.initial_spools(x0[0])
     z = jnp.zeros((), dtype)
     p_l0 = jnp.stack(kern.terms(x)[3]) if feedback is not None else None
     loop = fb.start(feedback, plant, x0, ng * x0[0::3], p_l0, jnp.asarray(cfg.dt, dtype), ng, cfg.delay, n, z)
@@ -259,7 +257,7 @@ def _rollout(plant, controller, reference, x0, max_error, feedback, *, cfg, spec
     xd_tab, jd_tab = jax.vmap(lambda t: controller.desired(t, reference))(ts)
     qref_tab = jax.vmap(lambda t: reference(t)[0])(ts)
     ng = tuple(c.ng for c in kern.joints)
-    p_supply = tuple(c.ps * cfg.pressure_limit if cfg.pressure_limit != 1.0 else c.ps for c in kern.joints)
+    p_supply = tuple(c.ps * cfg.pressure_limit for c in kern.joints)  # where a run stops (x 1.0: Ps exactly)
     u_max = kern.u_max
 
     def observe(k, x, cstate, status, t_stop, acc, valid=True, advance=False):

@@ -54,7 +54,7 @@ class Feedback(eqx.Module):
                           "for the noise to reach the controller", stacklevel=4)  # fmt: skip
         if exact:
             return None  # the true state: nothing to measure
-        return cls(ExactState() if estimator is None else estimator, _key(key))
+        return cls(estimator, _key(key))
 
 
 def _key(key):

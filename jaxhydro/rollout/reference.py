@@ -146,7 +146,7 @@ def simulate_reference(plant, controller, reference, x0, max_error, feedback=Non
 
 def _stop_pressure(plant, cfg):
     """|P_L| beyond which a run stops: the supply pressure times `cfg.pressure_limit`."""
-    return plant.supply_pressure if cfg.pressure_limit == 1.0 else plant.supply_pressure * cfg.pressure_limit
+    return plant.supply_pressure * cfg.pressure_limit  # x 1.0 is Ps exactly
 
 
 def _plant_rhs(plant, spec):

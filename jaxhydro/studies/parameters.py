@@ -100,16 +100,18 @@ PARAMETERS: dict[str, Parameter] = {
 PER_JOINT_KINDS = ("actuator", "valve", "friction", "sensors")
 
 
-def _part(plant: Plant, kind: str):
-    """The plant's part that holds a real-loop parameter: its valve, friction or sensors."""
-    return {"valve": plant.actuators.valve, "friction": plant.actuators.friction, "sensors": plant.sensors}[kind]
-
-
-_PART_PATH = {
+_PART_PATH = {  # the plant's part that holds a real-loop parameter, by kind
     "valve": lambda p: p.actuators.valve,
     "friction": lambda p: p.actuators.friction,
     "sensors": lambda p: p.sensors,
 }
+
+
+def _part(plant: Plant, kind: str):
+    """The plant's valve, friction or sensors (`kind`)."""
+    return _PART_PATH[kind](plant)
+
+
 _PART_HINT = {
     "valve": "a valve with that parameter (e.g. valve=jaxhydro.SecondOrderValve(...), --valve second-order)",
     "friction": "friction (friction=jaxhydro.Friction(...), or a 'friction' table in the loop file)",
@@ -177,8 +179,8 @@ def check_plant(plant: Plant, names) -> None:
         raise ValueError("uncertainty on 'g' needs gravity along -z (as default_plant builds it)")
     for name in names:
         kind = PARAMETERS[name].kind
-        if kind in _PART_PATH and not hasattr(_part(plant, kind), name):
-            part = _part(plant, kind)
+        part = _part(plant, kind) if kind in _PART_PATH else None
+        if kind in _PART_PATH and not hasattr(part, name):
             has = "none" if part is None else type(part).__name__
             raise ValueError(f"uncertainty on {name!r}: the nominal plant's {kind} ({has}) has no {name}; "
                              f"give the nominal plant {_PART_HINT[kind]}")  # fmt: skip
@@ -235,10 +237,8 @@ def apply(plant: Plant, values: dict) -> Plant:
     for kind, path in _PART_PATH.items():
         kw = {k: v for k, v in values.items() if PARAMETERS[k].kind == kind}
         if kw:
-            part, n = path(out), plant.n_joints
-            new = [jnp.broadcast_to(jnp.asarray(v, dtype=float), (n,)) for v in kw.values()]
+            new = [jnp.broadcast_to(jnp.asarray(v, dtype=float), (plant.n_joints,)) for v in kw.values()]
             out = eqx.tree_at(lambda p: [getattr(path(p), k) for k in kw], out, new)
-            del part
     if "U_max" in values:
         out = eqx.tree_at(lambda p: p.u_max, out, jnp.asarray(values["U_max"], dtype=plant.u_max.dtype))
     if "g" in values:

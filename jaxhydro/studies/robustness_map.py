@@ -34,9 +34,10 @@ from tqdm.auto import tqdm
 
 from ..plant import Plant, default_plant
 from ..rollout import Status, _prepare, simulate_batch
-from ..valve import FirstOrderValve, SecondOrderValve, substeps_for
+from ..valve import VALVES as _ALL_VALVES
+from ..valve import FirstOrderValve, substeps_for
 
-VALVES = {"first-order": FirstOrderValve, "second-order": SecondOrderValve}
+VALVES = {name: cls for name, cls in _ALL_VALVES.items() if cls.n_states}  # the models with a bandwidth
 CSV_COLUMNS = ("controller", "delay_periods", "bandwidth_hz", "payload_kg", "max_error_rad", "status", "chattering")
 
 
@@ -112,9 +113,8 @@ def make_valve(valve: str, bandwidth_hz: float, zeta_v: float = 0.7):
         A `FirstOrderValve` or `SecondOrderValve` with omega_v = 2 pi bandwidth_hz rad/s.
     """
     omega_v = 2.0 * np.pi * float(bandwidth_hz)
-    if valve == "first-order":
-        return FirstOrderValve(omega_v)
-    return SecondOrderValve(omega_v, float(zeta_v))
+    cls = VALVES[valve]
+    return cls(omega_v) if cls is FirstOrderValve else cls(omega_v, float(zeta_v))
 
 
 def cell_plant(plant: Plant | None, valve: str, bandwidth_hz: float, payload_kg: float, zeta_v: float = 0.7) -> Plant:
