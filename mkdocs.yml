@@ -58,6 +58,7 @@ plugins:
 nav:
   - Getting started: index.md
   - Guides:
+      - Your own robot (URDF, actuators, motion): guides/your-robot.md
       - Your own arm and controller: guides/custom-models.md
       - Monte Carlo: guides/monte-carlo.md
       - Tuning: guides/tuning.md

@@ -50,10 +50,11 @@ from .plant import (
     mass_matrix,
     plant_rhs,
 )
-from .reference import CycloidalReference
+from .reference import AbstractReference, CycloidalReference
 from .rollout import RK4, SimResult, Status, Summary, compile_ahead, simulate, simulate_batch
 from .schedule import Scheduled
 from .sensors import Measurement, Sensors
+from .splines import SampledReference, WaypointReference
 from .studies import LogNormal, MonteCarloResult, Normal, Uncertainty, Uniform, monte_carlo
 from .switching import AbstractSwitching, BoundaryLayer, Tanh, UnitVector
 from .utils import astype
@@ -80,7 +81,10 @@ __all__ = [
     "BoundaryLayer",
     "ControlInfo",
     "ControllerState",
+    "AbstractReference",
     "CycloidalReference",
+    "SampledReference",
+    "WaypointReference",
     "IJC",
     "Loop",
     "PISMC",

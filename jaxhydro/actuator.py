@@ -144,6 +144,55 @@ class Actuators(eqx.Module):
             values[name] = jnp.broadcast_to(v, (n_joints,))
         return cls(**values, valve=IdealValve() if valve is None else valve, friction=friction)
 
+    @classmethod
+    def from_file(cls, path, joint_names, valve: AbstractValve | None = None, friction: Friction | None = None,
+                  **symbols) -> Actuators:  # fmt: skip
+        """Actuators from a TOML or JSON file of docs/model.md symbols (`jaxhydro.sizing`): a
+        scalar applies to every joint, a table by joint name (or a list) gives per-joint
+        values, the rest keep their defaults.
+
+        Arguments:
+            path: the .toml or .json file.
+            joint_names: the arm's joint names (`arm.names`), which tables refer to.
+            valve: the valve model (default `IdealValve()`).
+            friction: the shaft friction (default None).
+            **symbols: values that take precedence over the file's.
+
+        Returns:
+            The `Actuators` of len(joint_names) joints.
+
+        Raises:
+            ValueError: an unknown symbol or joint name, a list of the wrong length, a
+                value outside its range, or a file that is not valid TOML/JSON.
+        """
+        from .sizing import read_symbols
+
+        values = {**read_symbols(path, tuple(joint_names)), **symbols}
+        return cls.uniform(len(joint_names), valve=valve, friction=friction, **values)
+
+    @classmethod
+    def sized_for(cls, arm, reference, payload: float = 0.0, margin: float = 0.6, **kwargs) -> Actuators:
+        """Actuators whose motors can drive `arm` along `reference` with `payload`: each
+        joint's displacement D_m chosen so that the peak torque the motion needs stays
+        within `margin` of D_m P_s (and the valve's area gradient w widened where the flow
+        at the peak speed needs it). `jaxhydro.sizing.size_for(...).summary()` says what it
+        chose.
+
+        Arguments:
+            arm: the `Arm`.
+            reference: the motion.
+            payload: the payload to size for, kg.
+            margin: the share of D_m P_s the peak torque may take, in (0, 1].
+            **kwargs: `t_final`, `u_max`, `g` and other actuator symbols, as for
+                `jaxhydro.sizing.size_for`.
+
+        Returns:
+            The sized `Actuators`.
+        """
+        from .sizing import size_for
+
+        return size_for(arm, reference, payload, margin, **kwargs).actuators
+
     # --- coefficients of the third-order form (4)-(10), docs/model.md 2 -------------
     @property
     def hydraulic_stiffness(self):

@@ -32,6 +32,14 @@ from .utils import as_float, is_host_value
 GRAVITY = 9.81  # m/s^2, docs/model.md section 1
 
 
+def _names(value):
+    return None if value is None else tuple(str(v) for v in value)
+
+
+def _limits(value):
+    return None if value is None else tuple((float(lo), float(hi)) for lo, hi in value)
+
+
 class Arm(eqx.Module):
     """A serial chain of N revolute joints with a point payload at the tool.
 
@@ -51,6 +59,15 @@ class Arm(eqx.Module):
             (symmetric positive semi-definite).
         tool: (3,) m, the tool point in the last link's frame.
         payload: () kg, the point mass xi at the tool point (docs/model.md 1).
+        joint_names: optional, N names (a URDF's joint names); studies and actuator files
+            address per-joint values by them.
+        joint_limits: optional, N (lower, upper) pairs, rad (+-inf: none); a reference
+            motion that leaves them is refused by name.
+        link_names: optional, N names of the links the joints move (a URDF's child links);
+            an uncertainty spec addresses `link_mass.NAME` by them.
+
+    The names and limits are static metadata (not leaves): they describe the arm, they do
+    not enter the dynamics.
 
     Raises:
         ValueError: a shape that does not match, a negative mass, a non-finite position,
@@ -66,6 +83,9 @@ class Arm(eqx.Module):
     link_inertia: Float[Array, "n 3 3"] = eqx.field(converter=as_float)
     tool: Float[Array, " 3"] = eqx.field(converter=as_float)
     payload: Float[Array, ""] = eqx.field(converter=as_float)
+    joint_names: tuple[str, ...] | None = eqx.field(default=None, static=True, converter=_names)
+    joint_limits: tuple[tuple[float, float], ...] | None = eqx.field(default=None, static=True, converter=_limits)
+    link_names: tuple[str, ...] | None = eqx.field(default=None, static=True, converter=_names)
 
     def __check_init__(self):
         n = self.n_joints
@@ -85,11 +105,103 @@ class Arm(eqx.Module):
         if _checks.is_concrete(self.joint_axis):
             norms = jnp.linalg.norm(self.joint_axis, axis=-1)
             _checks.check_range("norm of joint_axis", norms, lo=1 - 1e-9, hi=1 + 1e-9)
+        for name in ("joint_names", "joint_limits", "link_names"):
+            value = getattr(self, name)
+            if value is not None and len(value) != n:
+                raise ValueError(f"{name} must have one entry per joint ({n}), got {len(value)}")
+        for names in (self.joint_names, self.link_names):
+            if names is not None and len(set(names)) != len(names):
+                raise ValueError(f"joint and link names must be unique, got {list(names)}")
+        for name, (lo, hi) in zip(self.names, self.joint_limits or ()):
+            if not lo <= hi:
+                raise ValueError(f"joint_limits of {name}: lower {lo} > upper {hi}")
 
     @property
     def n_joints(self) -> int:
         """N, the number of joints."""
         return self.link_mass.shape[-1]
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The joints' names: `joint_names`, or joint_1 ... joint_N."""
+        return self.joint_names or tuple(f"joint_{i + 1}" for i in range(self.n_joints))
+
+    @classmethod
+    def from_urdf(cls, path_or_xml, base: str, tip: str, payload=0.0) -> Arm:
+        """The serial chain of revolute joints from link `base` to link `tip` of a URDF.
+
+        Fixed joints on the chain are merged into their parent link; every joint off the
+        chain (other branches, grippers, fingers) is locked at 0 and its subtree's mass and
+        inertia lumped into the chain link it hangs from (Pinocchio's reduced models); the
+        joint origins (xyz, rpy), axes and inertial frames are honoured exactly, meshes never
+        read. The base link's frame is the world; the tool point is `tip`'s frame origin.
+
+        Arguments:
+            path_or_xml: a URDF file's path, or its XML text.
+            base: the link the arm stands on.
+            tip: the link whose origin is the tool point.
+            payload: the point mass at the tool, kg.
+
+        Returns:
+            An `Arm` with `joint_names`, `joint_limits` (continuous joints: +-inf) and
+            `link_names` from the URDF.
+
+        Raises:
+            jaxhydro.urdf.URDFError (a ValueError): no such file or link, a tip not below the
+                base, a prismatic, planar or floating joint on the chain, a chain without a
+                revolute joint.
+        """
+        from .urdf import arm_fields
+
+        return cls(**arm_fields(path_or_xml, base, tip), payload=payload)
+
+    @classmethod
+    def planar(cls, lengths, masses, *, inertias=None, coms=None, payload=0.0, names=None) -> Arm:
+        """A planar chain of rods in the vertical x-z plane, every joint about -y (so that a
+        positive angle raises the link), each angle relative to the previous link.
+
+        Arguments:
+            lengths: (N,) link lengths, m; joint i+1 sits at the end of link i, the tool at the
+                end of the last.
+            masses: (N,) link masses, kg.
+            inertias: (N,) inertias about the centre of mass perpendicular to the rod, kg m^2
+                (default: slender rods, m l^2 / 12).
+            coms: (N,) centre of mass along each link from its joint, m (default: l / 2).
+            payload: point mass at the tool, kg.
+            names: optional joint names.
+
+        Returns:
+            An `Arm` of N joints (link 1 horizontal at q = 0).
+        """
+        from .kinematics import planar_fields
+
+        return cls(**planar_fields(lengths, masses, inertias, coms), payload=payload, joint_names=names)
+
+    @classmethod
+    def from_dh(cls, table, masses, *, coms=None, inertias=None, convention="standard",
+                payload=0.0, names=None) -> Arm:  # fmt: skip
+        """A chain from a Denavit-Hartenberg table of revolute joints.
+
+        Arguments:
+            table: (N, 4) rows (d, theta_offset, a, alpha) in m and rad: standard DH
+                (Craig's "distal": link i's frame at the end of link i, transform
+                Rz(theta) Tz(d) Tx(a) Rx(alpha)) or modified DH (`convention="modified"`,
+                Craig's "proximal": Rx(alpha) Tx(a) Rz(theta) Tz(d), a and alpha of the
+                previous link). The joint angle q adds to theta_offset.
+            masses: (N,) link masses, kg.
+            coms: (N, 3) centres of mass in each link's DH frame, m (default: the frame origin).
+            inertias: (N, 3, 3) inertias about the centre of mass in the DH frame, kg m^2
+                (default: 0).
+            convention: "standard" or "modified".
+            payload: point mass at the tool (the last DH frame's origin), kg.
+            names: optional joint names.
+
+        Returns:
+            An `Arm` of N joints whose kinematics are the DH table's.
+        """
+        from .kinematics import dh_fields
+
+        return cls(**dh_fields(table, masses, coms, inertias, convention), payload=payload, joint_names=names)
 
 
 def _rotation(axis: Float[Array, " 3"], angle) -> Float[Array, "3 3"]:

@@ -161,3 +161,37 @@ def check(plant, reference, t_final: float, *, context: str = "simulate") -> Non
             f"{context}: the reference asks more than the actuators can give: {problems}; use larger motors "
             f"(D_m), a higher supply pressure (Ps) or a slower or lighter motion ({escape})"
         )
+
+
+@eqx.filter_jit
+def _positions(reference, ts):
+    return jax.vmap(lambda t: reference(t)[0])(ts)
+
+
+def check_limits(plant, reference, t_final: float) -> None:
+    """Raise where the reference leaves a joint's limits (`Arm.joint_limits`) within
+    [0, t_final], naming the joint, when and by how much.
+
+    Arguments:
+        plant: the plant; skipped where its arm has no limits.
+        reference: the reference motion (skipped where its values are traced).
+        t_final: horizon, s.
+
+    Raises:
+        ValueError: one line naming the first joint whose reference leaves its limits.
+    """
+    arm = getattr(plant, "arm", None)
+    limits = getattr(arm, "joint_limits", None)
+    leaves = jax.tree_util.tree_leaves(eqx.filter(reference, eqx.is_array_like))
+    if limits is None or not all(is_concrete(x) for x in leaves):
+        return
+    with jax.ensure_compile_time_eval():
+        ts = jnp.linspace(0.0, float(t_final), 4 * N_TIMES)
+        q = np.asarray(_positions(reference, ts))
+    lo, hi = np.asarray(limits, float).T
+    for i, name in enumerate(arm.names):
+        outside = (q[:, i] < lo[i]) | (q[:, i] > hi[i])
+        if outside.any():
+            k = int(np.argmax(np.maximum(lo[i] - q[:, i], q[:, i] - hi[i])))
+            raise ValueError(f"reference: joint {name!r} reaches {q[k, i]:.4g} rad at t = {float(ts[k]):.2f} s, "
+                             f"beyond its limits [{lo[i]:.4g}, {hi[i]:.4g}] rad (Arm.joint_limits)")  # fmt: skip

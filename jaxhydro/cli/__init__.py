@@ -1,5 +1,5 @@
-"""The `jaxhydro` command line: one module per verb (`reproduce`, `montecarlo`, `tune`,
-`robustness-map`, `bench`), the options they share in `options`.
+"""The `jaxhydro` command line: one module per verb (`reproduce`, `simulate`, `montecarlo`,
+`tune`, `robustness-map`, `bench`), the options they share in `options`.
 
 Importing this package builds no study: each verb imports what it runs when it runs.
 """
@@ -11,9 +11,9 @@ import sys
 
 from .. import _xla
 from .._version import __version__
-from . import bench, montecarlo, options, reproduce, robustness_map, tune
+from . import bench, montecarlo, options, reproduce, robustness_map, simulate, tune
 
-VERBS = (reproduce, montecarlo, tune, robustness_map, bench)
+VERBS = (reproduce, simulate, montecarlo, tune, robustness_map, bench)
 
 
 def build_parser() -> options.Parser:

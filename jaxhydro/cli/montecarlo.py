@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from . import options
+from . import options, robot
 from .options import nonnegative_int, positive, positive_int
 
 UNCERTAINTY_HELP = (
@@ -63,6 +63,7 @@ def add_parser(sub) -> None:
                    help="adam step, as a fraction of each parameter's box (default: %(default)s)")  # fmt: skip
     m.add_argument("--sensitivity-batch", type=nonnegative_int, default=32,
                    help="samples the sensitivity gradient averages over; 0 skips it (default: %(default)s)")  # fmt: skip
+    robot.add_robot(m)
     options.add_loop(m)
     options.add_quiet(m)
     m.add_argument("--coordinator", metavar="HOST:PORT",
@@ -108,11 +109,11 @@ def run(args) -> int:
             raise ValueError(f"--gains given for {sorted(unused)}, which --controllers does not run")
         if not args.controllers:
             raise ValueError("--controllers must name at least one controller")
-        loop = options.loop_from(args)
+        plant, reference = robot.setup(args)
+        loop = options.loop_from(args, plant)
         diff = options.loop_resume_problem(args.out, loop, MARKER) if args.resume else None
         if diff:
             raise ValueError(f"cannot resume into {args.out!r}: it was made with {diff}; nothing there was changed")
-        plant, reference = options.paper_setup()
         # designed on the nominal model; every sample runs through the loop
         controllers = {c: gains_lib.design(c, plant, reference, given.get(c)) for c in args.controllers}
         undo = options.record_loop(args.out, loop, MARKER) if jax.process_index() == 0 else None

@@ -229,12 +229,14 @@ def add_loop(p) -> None:
                    + (", pressure (the pressure observer on the nominal model)" if "pressure" in ESTIMATORS else ""))
 
 
-def loop_from(args):
+def loop_from(args, plant=None):
     """The `jaxhydro.loop.Loop` the parsed loop options give: the loop file's entries, each
     flag overriding its own.
 
     Arguments:
         args: the parsed command line (a verb with `add_loop`).
+        plant: the nominal plant the loop is for (its joint count fixes per-joint lists;
+            default: the default arm).
 
     Returns:
         The `Loop` (the paper's, with no loop option).
@@ -280,8 +282,8 @@ def loop_from(args):
     loop = Loop.from_dict(d, source=source)
     from .. import default_plant
 
-    try:  # per-joint lists: one value per joint of the default arm
-        loop.apply(default_plant())
+    try:  # per-joint lists: one value per joint of the arm
+        loop.apply(default_plant() if plant is None else plant)
     except ValueError as exc:
         raise ValueError(f"{source}: {exc}") from None
     return loop
@@ -391,7 +393,8 @@ def by_controller(gains) -> dict:
 
 
 def paper_setup():
-    """The default arm, nominal, and the paper's motion: what every verb designs and runs on."""
+    """The default arm, nominal, and the paper's motion: what a verb designs and runs on
+    without the robot options (`robot.setup`)."""
     from .. import CycloidalReference, default_plant
     from ..reproduce import PAPER_MOTION
 

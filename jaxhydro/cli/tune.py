@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from . import options
+from . import options, robot
 from .options import (
     fraction,
     fraction_below_one,
@@ -110,6 +110,7 @@ def add_parser(sub) -> None:
     t.add_argument("--baselines", type=options.baselines, default=[],
                    help="also run derivative-free baselines on the same cost and budget: cma-es,nelder-mead "
                    "(needs the tune extra: cma, scipy)")  # fmt: skip
+    robot.add_robot(t)
     options.add_loop(t)
     options.add_quiet(t)
     t.set_defaults(func=run)
@@ -123,12 +124,17 @@ def _check(args) -> None:
         raise ValueError("--tail needs --reduce cvar (the mean weighs every plant)")
 
 
+def _mrad(value) -> str:
+    """A statistic in mrad; "n/a" where no sample finished (the statistics are None)."""
+    return "n/a" if value is None else f"{1e3 * value:.3f} mrad"
+
+
 def _print_report(report: dict, out) -> None:
     h = report["held_out"]
     for k in [k for k in h if isinstance(h[k], dict) and "cost" in h[k]]:
         mx, rms = h[k]["worst_joint_max_error_rad"], h[k]["worst_joint_rms_error_rad"]
-        print(f"{k:>11}: held-out cost {h[k]['cost']:.4g}, worst-joint max error median {1e3 * mx['q50']:.3f} mrad, "
-              f"RMS median {1e3 * rms['q50']:.3f} q99 {1e3 * rms['q99']:.3f} mrad, chattering {h[k]['n_chattering']}, "
+        print(f"{k:>11}: held-out cost {h[k]['cost']:.4g}, worst-joint max error median {_mrad(mx['q50'])}, "
+              f"RMS median {_mrad(rms['q50'])} q99 {_mrad(rms['q99'])}, chattering {h[k]['n_chattering']}, "
               f"failed {h[k]['n_failed']}")  # fmt: skip
     for cond, blk in report["unseen"].items():
         print(f"{cond:>11}: " + ", ".join(f"{k} cost {v['cost']:.4g} (failed {v['n_failed']}, chattering "
@@ -143,11 +149,11 @@ def run(args) -> int:
 
     try:
         _check(args)
-        loop = options.loop_from(args)
+        plant, reference = robot.setup(args)
+        loop = options.loop_from(args, plant)
         diff = options.loop_resume_problem(args.out, loop, MARKER) if args.resume else None
         if diff:
             raise ValueError(f"--resume: {args.out!r} was made with {diff} (start a new --out or drop --resume)")
-        plant, reference = options.paper_setup()
         plant = loop.apply(plant)
         cost = tuning.Cost(reduce=args.reduce, alpha=args.alpha, smoothing=args.smoothing, margin_cap=args.margin_cap,
                            pressure_cap=args.pressure_cap, roughness=args.roughness, pole_cap=args.pole_cap,

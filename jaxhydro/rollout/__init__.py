@@ -137,7 +137,7 @@ def _check_arguments(plant, controller, reference):
     if not (callable(reference) and hasattr(reference, "motor_state") and hasattr(reference, "n_joints")):
         raise TypeError(
             "simulate(plant, controller, reference, ...): reference must be a reference motion "
-            f"(e.g. jaxhydro.CycloidalReference), got {type(reference).__name__}"
+            f"(a jaxhydro.AbstractReference, e.g. jaxhydro.CycloidalReference), got {type(reference).__name__}"
         )
 
 
@@ -313,6 +313,7 @@ def _prepare(plant, controller, reference, t_final, dt, *, substeps=None, mode="
     n = plant.n_joints
     if reference.n_joints != n:
         raise ValueError(f"reference has {reference.n_joints} joints, the plant {n}")
+    capacity.check_limits(plant, reference, t_final)
     if check_capacity:
         capacity.check(plant, reference, t_final)
     if spec is None:

@@ -1,0 +1,177 @@
+"""One's own robot: reference motions through waypoints and samples, actuator files and
+sizing, joint limits, and the CLI's robot options."""
+
+import json
+import pathlib
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxhydro as jh
+from jaxhydro.capacity import capacity
+from jaxhydro.cli import main
+from jaxhydro.sizing import size_for
+
+DATA = pathlib.Path(__file__).parent / "data"
+BRANCHED = dict(path_or_xml=DATA / "branched.urdf", base="base", tip="tool")
+
+
+def _derivatives_by_autodiff(ref, t):
+    """q', q'' and q''' of the reference's q by forward-mode autodiff in t."""
+    q = lambda s: ref(s)[0]
+    d1 = jax.jacfwd(q)
+    d2 = jax.jacfwd(d1)
+    return d1(t), d2(t), jax.jacfwd(d2)(t)
+
+
+def test_waypoints_interpolate_with_rest_ends_and_continuous_jerk():
+    times, points = [0.0, 0.8, 1.5, 2.5], [[0, 0], [0.4, -0.3], [0.1, 0.2], [0.9, 0.5]]
+    ref = jh.WaypointReference(times, points)
+    for t, p in zip(times, points):
+        np.testing.assert_allclose(ref(t + 1e-12)[0] if t < 2.5 else ref(t)[0], p, atol=1e-9)
+    for t in (0.0, 2.5, 3.0):  # at rest at both ends and after
+        np.testing.assert_allclose(ref(t)[1:3], 0.0, atol=1e-12)
+    for t in (0.3, 0.8 - 1e-9, 0.8 + 1e-9, 2.0):  # the returned derivatives are q's
+        got = ref(t)[1:]
+        for a, b in zip(got, _derivatives_by_autodiff(ref, t)):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
+    for t in times[1:-1]:  # continuous up to q''' across the knots
+        left, right = ref(t - 1e-9), ref(t + 1e-9)
+        for a, b in zip(left, right):
+            np.testing.assert_allclose(a, b, atol=1e-6)
+    assert float(ref.end_time) == 2.5
+
+
+def test_sampled_reference_recovers_a_smooth_motion():
+    t = np.linspace(0.0, 2.0, 2001)
+    truth = lambda s: (np.sin(2 * s), -np.cos(s))
+    noise = np.random.default_rng(0).normal(scale=1e-5, size=(t.size, 2))
+    ref = jh.SampledReference(t, np.stack(truth(t), axis=1) + noise)
+    inner = jnp.linspace(0.2, 1.8, 41)
+    q, qd, qdd, _ = jax.vmap(ref)(inner)
+    s = np.asarray(inner)
+    np.testing.assert_allclose(q[:, 0], np.sin(2 * s), atol=2e-5)
+    np.testing.assert_allclose(qd[:, 0], 2 * np.cos(2 * s), atol=2e-3)
+    np.testing.assert_allclose(qdd[:, 1], np.cos(s), atol=5e-2)
+
+
+def test_sampled_reference_from_csv(tmp_path):
+    t = np.linspace(0, 1, 201)
+    path = tmp_path / "samples.csv"
+    np.savetxt(path, np.column_stack([t, 0.2 * t**2, -t]), delimiter=",", header="t,waist,shoulder", comments="")
+    ref = jh.SampledReference.from_csv(path, joint_names=("waist", "shoulder"))
+    np.testing.assert_allclose(ref(0.5)[0], [0.05, -0.5], atol=1e-9)
+    with pytest.raises(ValueError, match="no joint columns"):
+        jh.SampledReference.from_csv(path)
+
+
+@pytest.mark.parametrize(
+    "t, match",
+    [
+        (np.linspace(0, 1, 5), "t has 5 entries; at least 12"),
+        (np.r_[np.linspace(0, 1, 20), 0.5], "t must increase strictly: entry 20"),
+        (np.linspace(0, 0.05, 20), "shorter than 2 knot spacings"),
+    ],
+)
+def test_sampled_reference_bad_times(t, match):
+    with pytest.raises(ValueError, match=match):
+        jh.SampledReference(t, np.zeros((t.size, 2)))
+
+
+def test_reference_beyond_a_joint_limit_is_refused_before_compiling():
+    arm = jh.Arm.from_urdf(**BRANCHED)
+    plant = jh.Plant(arm=arm, actuators=jh.Actuators.uniform(3), gravity=np.array([0.0, 0.0, -9.81]), u_max=10.0)
+    ref = jh.WaypointReference([0, 1], [[0, 0, 0], [0.5, 2.4, 0]])  # shoulder's limits: [-2, 2]
+    ctl = jh.PISMC.design(plant, ref)
+    with pytest.raises(ValueError, match="joint 'shoulder' reaches 2.4 rad at t = 1.00 s, beyond its limits"):
+        jh.simulate(plant, ctl, ref, t_final=1.5)
+    inside = jh.CycloidalReference.within_limits(arm, fraction=0.4)
+    np.testing.assert_allclose(inside.q_goal - inside.q_start, [2.4, 1.6, 2.0])
+
+
+def test_actuator_file(tmp_path):
+    names = ("waist", "shoulder", "elbow")
+    good = tmp_path / "act.toml"
+    good.write_text('Ps = 21e6\nDm = [1e-6, 2e-6, 3e-6]\n[beta_e]\nelbow = 0.7e9\n')
+    act = jh.Actuators.from_file(good, names)
+    np.testing.assert_allclose(act.Ps, 21e6)
+    np.testing.assert_allclose(act.Dm, [1e-6, 2e-6, 3e-6])
+    np.testing.assert_allclose(act.beta_e, [1e9, 1e9, 0.7e9])  # the others keep the default
+    js = tmp_path / "act.json"
+    js.write_text(json.dumps({"Kv": {"waist": 6e-5}}))
+    np.testing.assert_allclose(jh.Actuators.from_file(js, names).Kv, [6e-5, 5e-5, 5e-5])
+    for text, match in [("Pz = 1", r"unknown actuator symbol\(s\) \['Pz'\]"),
+                        ("[Dm]\nknee = 1e-6", r"Dm names unknown joint\(s\) \['knee'\]"),
+                        ("Dm = [1e-6]", "Dm lists 1 values; the arm has 3 joints"),
+                        ("Ps = -1", "Ps"), ("Ps = ", "not valid TOML")]:  # fmt: skip
+        bad = tmp_path / "bad.toml"
+        bad.write_text(text)
+        with pytest.raises(ValueError, match=match):
+            jh.Actuators.from_file(bad, names)
+
+
+def test_sizing_meets_its_margin():
+    """The sized motors give the motion's peak torque within the margin (the capacity check,
+    run independently on the sized plant), where the default ones fall short."""
+    arm = jh.Arm.from_urdf(**BRANCHED)
+    ref = jh.CycloidalReference.within_limits(arm, fraction=0.6, duration=1.0)
+    gravity = np.array([0.0, 0.0, -9.81])
+    default = jh.Plant(arm=arm, actuators=jh.Actuators.uniform(3, Ps=4e6), gravity=gravity, u_max=10.0)
+    assert capacity(default, ref, 1.0).ratio.max() > 1
+    sizing = size_for(arm, ref, payload=2.0, margin=0.5, Ps=4e6)
+    sized = jh.Plant(arm=jh.Arm.from_urdf(**BRANCHED, payload=2.0), actuators=sizing.actuators, gravity=gravity,
+                     u_max=10.0)  # fmt: skip
+    ratio = capacity(sized, ref, 1.0).ratio
+    assert ratio.max() == pytest.approx(0.5, rel=1e-6)  # the neediest joint sits at the margin
+    assert np.all(ratio <= 0.5 + 1e-9)
+    assert "shoulder: needs" in sizing.summary()
+    with pytest.raises(ValueError, match=r"margin must be in \(0, 1\]"):
+        size_for(arm, ref, margin=1.5)
+
+
+def _cli(args, capsys):
+    code = main(args)
+    return code, capsys.readouterr()
+
+
+def test_cli_simulate_a_urdf_arm_on_waypoints(tmp_path, capsys):
+    wp = tmp_path / "wp.json"
+    wp.write_text(json.dumps({"times": [0, 0.3, 0.6], "waypoints": [[0, 0, 0], [0.1, 0.05, -0.1], [0.2, 0.1, 0]]}))
+    out = tmp_path / "run"
+    code, cap = _cli(["simulate", "--robot", str(DATA / "branched.urdf"), "--base", "base", "--tip", "tool",
+                      "--trajectory", str(wp), "--t-final", "0.8", "--out", str(out)], capsys)  # fmt: skip
+    assert code == 0, cap.err
+    header = (out / "run.csv").read_text().splitlines()[0].split(",")
+    assert header == ["t"] + [f"{k}_{i}" for k in ("q", "q_ref", "u", "pl") for i in (1, 2, 3)]
+    data = np.loadtxt(out / "run.csv", delimiter=",", skiprows=1)
+    assert data.shape == (801, 13)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["joints"] == ["waist", "shoulder", "elbow"] and summary["status"] == "finished"
+    # the run's own error, recomputed from the log
+    np.testing.assert_allclose(np.abs(data[:, 1:4] - data[:, 4:7]).max(axis=0), summary["max_error_rad"], rtol=1e-6)
+    assert max(summary["max_error_rad"]) < 2e-3
+
+
+@pytest.mark.parametrize(
+    "extra, match",
+    [
+        (["--base", "base", "--tip", "nowhere"], "tip: no link 'nowhere'"),
+        (["--base", "base", "--tip", "finger_left"], "'finger_left_joint' .* is prismatic"),
+        ([], "--robot needs --base and --tip"),
+    ],
+)
+def test_cli_robot_bad_input(extra, match, capsys, tmp_path):
+    code, cap = _cli(["simulate", "--robot", str(DATA / "branched.urdf"), *extra, "--out", str(tmp_path / "o")],
+                     capsys)  # fmt: skip
+    assert code == 2 and len(cap.err.strip().splitlines()) == 1
+    assert re.search(match, cap.err)
+
+
+def test_cli_size_margin_is_checked_by_argparse(capsys, tmp_path):
+    with pytest.raises(SystemExit) as exit_:
+        main(["simulate", "--size-actuators", "2", "--out", str(tmp_path / "o")])
+    assert exit_.value.code == 2
+    assert re.search(r"--size-actuators: must be a finite number in \(0, 1\]", capsys.readouterr().err)
