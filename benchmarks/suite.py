@@ -95,7 +95,42 @@ def throughput(batches, devices, repeats, budget_s, fresh, log):
                     f"(trace + compile {timing['compile_s']:.1f} s)")  # fmt: skip
     res["real_loop"] = real_loop(max(devices), repeats, budget_s, log)
     common.save(name, res)
+    res["six_dof"] = six_dof(max(devices), repeats, budget_s, log)
+    common.save(name, res)
     return res
+
+
+SIX_DOF = ("tests/data/six_dof.urdf", "base_link", "tool0")  # a UR5-like arm (the UR5's DH geometry)
+
+
+def six_dof_setup():
+    """The UR5-like 6-DOF arm from its URDF, default actuators and PISMC gains, a cycloid across
+    the middle 40 % of each joint's range in 2 s (the paper motion's duration)."""
+    import pathlib
+
+    path, base, tip = SIX_DOF
+    arm = jh.Arm.from_urdf(pathlib.Path(__file__).resolve().parents[1] / path, base, tip)
+    plant = jh.Plant(arm=arm, actuators=jh.Actuators.uniform(6), gravity=np.array([0.0, 0.0, -9.81]), u_max=10.0)
+    ref = jh.CycloidalReference.within_limits(arm, fraction=0.4, duration=2.0)
+    return plant, jh.PISMC.design(plant, ref), ref
+
+
+def six_dof(n_devices, repeats, budget_s, log, batch=1024):
+    """The 6-DOF arm against the default 3-DOF arm at `batch` (float64, sharded over
+    `n_devices`), compiled ahead and timed in alternation."""
+    xs = sharded(payloads(batch), n_devices)
+    compiled, cases = {}, {}
+    for name, (plant, ctrl, ref) in (("3-DOF default arm", setup()), ("6-DOF UR5-like arm", six_dof_setup())):
+        t0 = time.perf_counter()
+        compiled[name] = jax.jit(batch_rollout(plant, ctrl, ref)).lower(xs).compile()
+        cases[name] = dict(compile_s=time.perf_counter() - t0, n_joints=plant.n_joints)
+    timings = common.time_interleaved(compiled, xs, repeats=repeats, budget_s=budget_s)
+    for name, t in timings.items():
+        cases[name].update(**t, trajectories_per_s=batch / t["median_s"])
+        log(f"  throughput {name}: {cases[name]['trajectories_per_s']:.0f} traj/s "
+            f"(compile {cases[name]['compile_s']:.1f} s)")  # fmt: skip
+    ratio = timings["3-DOF default arm"]["median_s"] / timings["6-DOF UR5-like arm"]["median_s"]
+    return dict(batch=batch, devices=n_devices, urdf=SIX_DOF[0], cases=cases, throughput_vs_3dof=ratio)
 
 
 def real_loop_cases():

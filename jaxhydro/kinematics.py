@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .urdf import clean
+
 
 def _rot_x(a: float) -> np.ndarray:
     c, s = np.cos(a), np.sin(a)
@@ -82,11 +84,11 @@ def dh_fields(table, masses, coms=None, inertias=None, convention: str = "standa
         link_inertia = np.stack([turn[i] @ inertias[i] @ turn[i].T for i in range(n)])
         tool = end[-1]
     return dict(
-        joint_origin=origin,
-        joint_rotation=rotation,
+        joint_origin=clean(origin),
+        joint_rotation=clean(rotation),
         joint_axis=np.tile([0.0, 0.0, 1.0], (n, 1)),
         link_mass=masses,
-        link_com=link_com,
-        link_inertia=link_inertia,
-        tool=tool,
+        link_com=clean(link_com),
+        link_inertia=clean(link_inertia),
+        tool=clean(tool),
     )

@@ -175,3 +175,28 @@ def test_cli_size_margin_is_checked_by_argparse(capsys, tmp_path):
         main(["simulate", "--size-actuators", "2", "--out", str(tmp_path / "o")])
     assert exit_.value.code == 2
     assert re.search(r"--size-actuators: must be a finite number in \(0, 1\]", capsys.readouterr().err)
+
+
+def test_uncertainty_by_joint_and_link_name():
+    """SYMBOL.JOINT varies one joint's entry, link_mass.LINK one link's mass; the rest stay."""
+    from jaxhydro.studies import parameters
+
+    arm = jh.Arm.from_urdf(**BRANCHED)
+    plant = jh.Plant(arm=arm, actuators=jh.Actuators.uniform(3), gravity=np.array([0.0, 0.0, -9.81]), u_max=10.0)
+    spec = {"beta_e.elbow": {"dist": "uniform", "low": 0.5, "high": 0.6, "relative": True},
+            "link_mass.forearm": {"dist": "uniform", "low": 3.0, "high": 4.0},
+            "beta_e": {"dist": "uniform", "low": 0.9, "high": 1.1, "relative": True}}  # fmt: skip
+    u = jh.Uncertainty.from_json(spec)
+    values = u.sample(jax.random.key(0), np.arange(8), plant)
+    assert values["beta_e.elbow"].shape == (8,) and np.all((values["beta_e.elbow"] >= 5e8) & (values["beta_e.elbow"] <= 6e8))
+    one = parameters.apply(plant, {k: v[0] for k, v in values.items()})
+    np.testing.assert_allclose(one.actuators.beta_e[:2], values["beta_e"][0, :2])  # the shared factor
+    assert float(one.actuators.beta_e[2]) == pytest.approx(values["beta_e.elbow"][0])  # the joint's own
+    np.testing.assert_allclose(one.arm.link_mass, [6.0, 6.2, values["link_mass.forearm"][0]])
+    assert float(parameters.nominal(plant, "link_mass.forearm")) == pytest.approx(3.3)
+    for name, match in [("beta_e.knee", "the arm has no joint 'knee'"), ("link_mass.hand", "the arm has no link 'hand'"),
+                        ("payload.elbow", "payload has no value per joint")]:  # fmt: skip
+        with pytest.raises(ValueError, match=match):
+            parameters.check_plant(plant, [name])
+    with pytest.raises(ValueError, match="link_mass.LINK needs a URDF arm"):
+        parameters.check_plant(jh.default_plant(), ["link_mass.upper"])

@@ -93,7 +93,8 @@ class SampleRollout(eqx.Module):
         parameters.check_plant(plant, uncertainty.names)
         check_study_capacity(plant, reference, uncertainty, t_final)
         support = uncertainty.support(plant)
-        fastest = parameters.apply(plant, {"omega_v": support["omega_v"][1]}) if "omega_v" in support else plant
+        fast = {k: hi for k, (_, hi) in support.items() if parameters.get(k).symbol == "omega_v"}
+        fastest = parameters.apply(plant, fast) if fast else plant
         cfg, _, x0, max_error = _prepare(
             plant, controller, reference, t_final, dt, save_every=save_every, checkpoint=checkpoint,
             max_error=max_error, kernel="reference", delay=delay, substeps=substeps_for(fastest.valve, dt),

@@ -13,7 +13,10 @@ pytrees: under `jax.vmap` over `values` they build a batch of plants.
 * the real loop's (docs/model.md 9), (N,) per joint like the actuator symbols, on a
   plant that has the part: the valve's (omega_v rad/s, zeta_v), the friction's
   (coulomb, viscous, stribeck, stribeck_speed, speed_scale) and the sensors'
-  (angle_resolution, angle_noise rad, pressure_noise Pa).
+  (angle_resolution, angle_noise rad, pressure_noise Pa);
+* one joint's entry of a per-joint symbol, by the arm's joint name: ``beta_e.elbow_joint``
+  (`Arm.names`: a URDF's joint names, else joint_1..joint_N), a scalar per sample;
+* one link's mass by the arm's link name (`Arm.link_names`): ``link_mass.wrist_3_link``, kg.
 """
 
 from __future__ import annotations
@@ -51,12 +54,18 @@ class Parameter:
     lo_open: bool
     hi: float | None
     kind: str
+    member: str | None = None  # the joint (or link) of a SYMBOL.NAME parameter
+
+    @property
+    def symbol(self) -> str:
+        """The symbol without its member: "beta_e" of "beta_e.elbow_joint"."""
+        return self.name.split(".", 1)[0]
 
     @property
     def per_joint(self) -> bool:
         """Whether the parameter has one value per joint (the actuators', the valve's, the
-        friction's and the sensors')."""
-        return self.kind in PER_JOINT_KINDS
+        friction's and the sensors', unless one joint's entry is named)."""
+        return self.kind in PER_JOINT_KINDS and self.member is None
 
     def interval(self) -> str:
         """The physical range in interval notation, e.g. "(0, inf)"."""
@@ -119,21 +128,44 @@ _PART_HINT = {
 }
 
 
+LINK_MASS = Parameter("link_mass", "kg", 0.0, False, None, "link")  # only as link_mass.LINK
+
+
 def get(name: str) -> Parameter:
     """The `Parameter` of a name.
 
     Arguments:
-        name: a symbol `jaxhydro.default_plant` accepts.
+        name: a symbol `jaxhydro.default_plant` accepts, SYMBOL.JOINT for one joint's entry
+            of a per-joint symbol, or link_mass.LINK.
 
     Returns:
         Its `Parameter`.
 
     Raises:
-        ValueError: an unknown name.
+        ValueError: an unknown name, or a member of a symbol that is not per joint.
     """
+    symbol, _, member = name.partition(".")
+    if member:
+        base = LINK_MASS if symbol == "link_mass" else get(symbol)
+        if base.kind != "link" and not base.per_joint:
+            raise ValueError(f"unknown plant parameter {name!r}: {symbol} has no value per joint to pick "
+                             f"{member!r} from (SYMBOL.JOINT takes the per-joint symbols and link_mass.LINK)")  # fmt: skip
+        return dataclasses.replace(base, name=name, member=member)
     if name not in PARAMETERS:
-        raise ValueError(f"unknown plant parameter {name!r}; the parameters are {sorted(PARAMETERS)}")
+        raise ValueError(f"unknown plant parameter {name!r}; the parameters are {sorted(PARAMETERS)}, "
+                         "SYMBOL.JOINT (one joint's entry of a per-joint symbol) and link_mass.LINK")  # fmt: skip
     return PARAMETERS[name]
+
+
+def _member_index(plant: Plant, p: Parameter) -> int:
+    """The joint (or link) index a SYMBOL.NAME parameter names on this plant's arm."""
+    arm = plant.arm
+    names = arm.link_names if p.kind == "link" else arm.names
+    if p.member not in (names or ()):
+        what = "link" if p.kind == "link" else "joint"
+        have = list(names) if names else "none (the arm has no link names: link_mass.LINK needs a URDF arm)"
+        raise ValueError(f"uncertainty on {p.name!r}: the arm has no {what} {p.member!r} (its {what}s: {have})")
+    return list(names).index(p.member)
 
 
 def _arm_symbols(arm) -> dict:
@@ -159,8 +191,10 @@ def check_plant(plant: Plant, names) -> None:
     if not isinstance(plant, Plant):
         raise TypeError(f"the nominal plant must be a jaxhydro.Plant, got {type(plant).__name__}")
     for name in names:
-        get(name)
-    arm_names = [n for n in names if PARAMETERS[n].kind == "arm"]
+        p = get(name)
+        if p.member is not None:
+            _member_index(plant, p)
+    arm_names = [n for n in names if get(n).kind == "arm"]
     if arm_names:
         arm = plant.arm
         rebuilt = anthropomorphic_arm(**_arm_symbols(arm), payload=arm.payload) if arm.n_joints == 3 else None
@@ -178,12 +212,12 @@ def check_plant(plant: Plant, names) -> None:
     if "g" in names and not np.allclose(np.asarray(plant.gravity)[:2], 0.0):
         raise ValueError("uncertainty on 'g' needs gravity along -z (as default_plant builds it)")
     for name in names:
-        kind = PARAMETERS[name].kind
-        part = _part(plant, kind) if kind in _PART_PATH else None
-        if kind in _PART_PATH and not hasattr(part, name):
+        p = get(name)
+        part = _part(plant, p.kind) if p.kind in _PART_PATH else None
+        if p.kind in _PART_PATH and not hasattr(part, p.symbol):
             has = "none" if part is None else type(part).__name__
-            raise ValueError(f"uncertainty on {name!r}: the nominal plant's {kind} ({has}) has no {name}; "
-                             f"give the nominal plant {_PART_HINT[kind]}")  # fmt: skip
+            raise ValueError(f"uncertainty on {name!r}: the nominal plant's {p.kind} ({has}) has no {p.symbol}; "
+                             f"give the nominal plant {_PART_HINT[p.kind]}")  # fmt: skip
 
 
 def nominal(plant: Plant, name: str):
@@ -196,7 +230,11 @@ def nominal(plant: Plant, name: str):
     Returns:
         (N,) for actuator symbols, () otherwise, in the parameter's unit.
     """
-    kind = get(name).kind
+    p = get(name)
+    if p.member is not None:
+        whole = plant.arm.link_mass if p.kind == "link" else nominal(plant, p.symbol)
+        return jnp.asarray(whole)[_member_index(plant, p)]
+    kind = p.kind
     if kind == "actuator":
         return getattr(plant.actuators, name)
     if kind in _PART_PATH:
@@ -210,6 +248,21 @@ def nominal(plant: Plant, name: str):
     return -plant.gravity[2]
 
 
+def _with_members(plant: Plant, values: dict) -> dict:
+    """`values` with each SYMBOL.NAME entry written into its symbol's per-joint array (the
+    symbol's own value where given, else the plant's), so that `apply` sees whole symbols."""
+    out = {k: v for k, v in values.items() if "." not in k}
+    for name, v in values.items():
+        p = get(name)
+        if p.member is None:
+            continue
+        i = _member_index(plant, p)
+        whole = out.get(p.symbol, plant.arm.link_mass if p.kind == "link" else nominal(plant, p.symbol))
+        whole = jnp.broadcast_to(jnp.asarray(whole, dtype=float), (plant.n_joints,))
+        out[p.symbol] = whole.at[i].set(jnp.asarray(v, dtype=whole.dtype))
+    return out
+
+
 def apply(plant: Plant, values: dict) -> Plant:
     """A plant with some parameters replaced (traceable: under `jax.vmap` it builds a batch).
 
@@ -220,7 +273,10 @@ def apply(plant: Plant, values: dict) -> Plant:
     Returns:
         The new `Plant`.
     """
+    values = _with_members(plant, values)
     arm = plant.arm
+    if "link_mass" in values:
+        arm = eqx.tree_at(lambda a: a.link_mass, arm, values.pop("link_mass"))
     arm_kw = {k: v for k, v in values.items() if PARAMETERS[k].kind == "arm"}
     if arm_kw:
         arm = anthropomorphic_arm(**{**_arm_symbols(arm), **arm_kw}, payload=arm.payload)
