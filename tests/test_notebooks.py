@@ -9,8 +9,9 @@ import pytest
 NOTEBOOKS = sorted((pathlib.Path(__file__).resolve().parents[1] / "notebooks").glob("*.ipynb"))
 
 
-def test_the_four_notebooks_exist():
-    assert [p.name for p in NOTEBOOKS] == ["01_reproduce_paper.ipynb", "02_monte_carlo.ipynb", "03_gradient_tuning.ipynb", "04_real_loop.ipynb"]
+def test_the_five_notebooks_exist():
+    assert [p.name for p in NOTEBOOKS] == ["01_reproduce_paper.ipynb", "02_monte_carlo.ipynb", "03_gradient_tuning.ipynb", "04_real_loop.ipynb",
+                                          "05_your_robot.ipynb"]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
