@@ -53,6 +53,11 @@ def _f(x):
     return np.asarray(x).tolist()
 
 
+def _finite(x):
+    """As a list, infinities as None (JSON has no infinity): an uncertified gamma."""
+    return [v if np.isfinite(v) else None for v in _f(x)]
+
+
 def check_gains(gains: dict) -> None:
     """The study's gains are fixed gains: its certified gammas, unit-vector run and hitting
     condition are those of one PISMC design, so a schedule (a gains file with "knots") is
@@ -120,7 +125,8 @@ def _checks(runs, gap, ps) -> dict:
         "PISMC max error < 1e-3 rad, 0 and 10 kg": bool(all(np.all(maxe("PISMC", i) < 1e-3) for i in range(2))),
         "PISMC |P_L| < Ps and no valve saturation": bool(
             all(
-                np.all(np.asarray(runs["PISMC"][i].summary.peak_load_pressure) < ps)
+                int(runs["PISMC"][i].status) != Status.OVERPRESSURE
+                and np.all(np.asarray(runs["PISMC"][i].summary.peak_load_pressure) < ps)
                 and np.all(np.asarray(runs["PISMC"][i].summary.saturated_fraction) == 0)
                 for i in range(2)
             )
@@ -134,11 +140,11 @@ def _checks(runs, gap, ps) -> dict:
     }  # fmt: skip
 
 
-def _report(kw, runs, bounds, worst, g_cert, g_paper, hitting, gap, checks) -> dict:
+def _report(kw, runs, bounds, worst, g_cert, g_paper, hitting, gap, checks, motion) -> dict:
     """report.json, but for its "seconds"."""
     rms = lambda name, i: np.asarray(runs[name][i].summary.rms_error)
     return dict(
-        setup=dict(motion=PAPER_MOTION, t_final_s=T_FINAL, dt_s=DT, payloads_kg=list(PAYLOADS),
+        setup=dict(motion=motion, t_final_s=T_FINAL, dt_s=DT, payloads_kg=list(PAYLOADS),
                    pismc=kw["pismc"] or dict(poles=[-80, -100, -120], gammas=[1e3, 1e5, 1e5], delta=2e4),
                    ijc=kw["ijc"] or dict(poles=[-70, -87.5, -105])),
         runs={name: {f"{xi:.0f}kg": _summary(runs[name][i]) for i, xi in enumerate(PAYLOADS)} for name in runs},
@@ -152,7 +158,7 @@ def _report(kw, runs, bounds, worst, g_cert, g_paper, hitting, gap, checks) -> d
             mu_closed_loop_signs=_f(bounds.mu_per_payload), mu_worst_sign_pattern=_f(worst.mu_per_payload),
             kappa_CB=float(bounds.kappa),
         ),
-        certified_gammas=dict(mu_based=_f(g_cert), paper_1_plus_beta=_f(g_paper), working=[1e3, 1e5, 1e5]),
+        certified_gammas=dict(mu_based=_finite(g_cert), paper_1_plus_beta=_finite(g_paper), working=[1e3, 1e5, 1e5]),
         hitting_condition={
             name: {f"{xi:.0f}kg": dict(samples=int(h.n_samples), outside_boundary_layer=int(h.n_outside),
                                         fraction_held_outside=float(h.fraction_held))
@@ -173,10 +179,10 @@ def _log_results(log, rows, report, bounds, worst, runs, out) -> None:
     log(f"alpha = {float(bounds.alpha):.3g}, beta = {float(bounds.beta):.3g}, kappa(C B_bar) = {float(bounds.kappa):.3g}")
     log("mu (closed-loop signs) per payload 0..10 kg: " + " ".join(f"{m:.3g}" for m in _f(bounds.mu_per_payload)))
     log(f"mu over all sign patterns: min {float(worst.mu):.3g}")
-    log("certified gammas (mu-based): " + ", ".join(f"{g:.3g}" for g in g_cert)
-        + "  | paper's (1+beta) form: " + ", ".join(f"{g:.3g}" for g in g_paper)
+    log("certified gammas (mu-based): " + ", ".join("none" if g is None else f"{g:.3g}" for g in g_cert)
+        + "  | paper's (1+beta) form: " + ", ".join("none" if g is None else f"{g:.3g}" for g in g_paper)
         + "  | working: 1e3, 1e5, 1e5")  # fmt: skip
-    for i, xi in enumerate(PAYLOADS):
+    for i, xi in enumerate(PAYLOADS if "PISMC certified" in runs else ()):
         r = runs["PISMC certified"][i]
         log(f"  certified run at {xi:.0f} kg: saturated {100 * float(np.mean(r.summary.saturated_fraction)):.1f} % "
             f"of samples, max error {float(np.max(r.summary.max_error)):.3g} rad, "
@@ -208,7 +214,15 @@ def skipped_checks(loop: Loop) -> dict:
     return {CONTINUOUS_CHECK: f"it needs the continuous-time rollout, which cannot run {listed}"}
 
 
-def run(out_dir="reproduce_out", log=print, gains: dict | None = None, loop: Loop | None = None) -> dict:
+def _motion(reference) -> dict:
+    """The motion as report.json records it: a cycloid's ends and duration, else its kind."""
+    if isinstance(reference, CycloidalReference):
+        return {k: np.asarray(getattr(reference, k)).tolist() for k in ("q_start", "q_goal", "duration")}
+    return dict(kind=type(reference).__name__, end_time=float(reference.end_time))
+
+
+def run(out_dir="reproduce_out", log=print, gains: dict | None = None, loop: Loop | None = None,
+        plant=None, reference=None) -> dict:  # fmt: skip
     """Run the study, write figures and JSON into out_dir, return the report dict.
 
     Arguments:
@@ -220,6 +234,9 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None, loop: Loo
             The controllers, the bounds and the certified gammas are those of the nominal
             model; checks the loop rules out are skipped (`skipped_checks`) and listed in
             report.json's "loop" with the loop file (`Loop.to_dict`).
+        plant: the nominal plant, without payload (default: `default_plant()`; your own arm:
+            docs/guides/your-robot.md). The runs carry 0 and 10 kg at its tool.
+        reference: the motion (default: the paper's cycloid, `PAPER_MOTION`).
 
     Returns:
         The report (as written to report.json).
@@ -237,12 +254,14 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None, loop: Loo
     kw = {c: {k: v for k, v in gains.get(c, {}).items() if k != "controller"} for c in ("pismc", "ijc")}
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    ref = CycloidalReference(**PAPER_MOTION)
-    plant = default_plant(payload=0.0)  # the nominal model the controllers are designed on
+    ref = CycloidalReference(**PAPER_MOTION) if reference is None else reference
+    custom = plant is not None
+    plant = default_plant(payload=0.0) if plant is None else plant  # the nominal model the controllers are designed on
     ctrls = _design(plant, ref, kw)
     rig, real = loop.apply(plant), loop.options  # what every run goes through (the paper's: plant itself)
     skipped = skipped_checks(loop)
-    log("jaxhydro reproduce: default 3-DOF arm, paper motion, 1 kHz sampled loop, RK4 plant steps"
+    arm = f"a {plant.n_joints}-DOF arm ({', '.join(plant.arm.names)})" if custom else "default 3-DOF arm"
+    log(f"jaxhydro reproduce: {arm}, {'paper' if reference is None else 'your'} motion, 1 kHz sampled loop, RK4 plant steps"
         + ("" if loop.ideal else f"; real loop: {loop.describe()}"))  # fmt: skip
     sampled, continuous = dict(t_final=T_FINAL, dt=DT, **real), dict(t_final=T_FINAL, dt=DT, **CONTINUOUS)
     first = rig.with_payload(PAYLOADS[0])  # as _batched passes it
@@ -262,9 +281,12 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None, loop: Loo
     worst = design.uncertainty_bounds(plant, ctrls["PISMC"], ref, payloads=np.linspace(0, 10, 11), signs="all")
     g_cert = design.certified_gammas(ctrls["PISMC"], bounds)
     g_paper = design.certified_gammas(ctrls["PISMC"], bounds, paper=True)
-    ctrls["PISMC certified"] = PISMC.design(plant, ref, **{**kw["pismc"], "gammas": g_cert})
-    runs["PISMC certified"] = _batched(rig, ctrls["PISMC certified"], ref, PAYLOADS, **real)
-    log(f"  bounds and certified run done ({time.perf_counter() - start:.1f} s)")
+    if np.all(np.isfinite(np.asarray(g_cert))):
+        ctrls["PISMC certified"] = PISMC.design(plant, ref, **{**kw["pismc"], "gammas": g_cert})
+        runs["PISMC certified"] = _batched(rig, ctrls["PISMC certified"], ref, PAYLOADS, **real)
+        log(f"  bounds and certified run done ({time.perf_counter() - start:.1f} s)")
+    else:  # mu <= 0 somewhere on the payload range: no finite gamma satisfies (35)
+        log("  the uncertainty bounds certify no finite gammas on this arm (mu <= 0): no certified run")
 
     gap = None
     if not skipped:  # sampled against continuous (boundary layer, adaptive Tsit5)
@@ -274,14 +296,14 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None, loop: Loo
 
     hitting = {
         name: [design.hitting_report(rig.with_payload(xi), ctrls[name], ref, r) for xi, r in zip(PAYLOADS, runs[name])]
-        for name in ("PISMC", "PISMC unit-vector", "PISMC certified")
+        for name in ("PISMC", "PISMC unit-vector", "PISMC certified") if name in ctrls
     }
     rows = [rec for name, rs in runs.items() for xi, r in zip(PAYLOADS, rs) for rec in metrics.records(r, name, xi)]
     elapsed_runs = time.perf_counter() - start
     drawn.result()  # (re-raises what drawing raised)
 
     checks = _checks(runs, gap, float(plant.actuators.Ps[0]))
-    report = _report(kw, runs, bounds, worst, g_cert, g_paper, hitting, gap, checks)
+    report = _report(kw, runs, bounds, worst, g_cert, g_paper, hitting, gap, checks, _motion(ref))
     if not loop.ideal:
         report["loop"] = dict(file=loop.to_dict(), description=loop.describe(), skipped_checks=skipped)
     report["seconds"] = dict(runs_and_analysis=elapsed_runs, total=time.perf_counter() - start)

@@ -200,3 +200,16 @@ def test_uncertainty_by_joint_and_link_name():
             parameters.check_plant(plant, [name])
     with pytest.raises(ValueError, match="link_mass.LINK needs a URDF arm"):
         parameters.check_plant(jh.default_plant(), ["link_mass.upper"])
+
+
+@pytest.mark.parametrize("verb", ["reproduce", "simulate", "montecarlo", "tune"])
+def test_every_verb_takes_the_robot_options(verb, capsys, tmp_path):
+    """Each verb reads the robot options through the one setup: a bad one is the same line."""
+    extra = ["--samples", "4"] if verb == "montecarlo" else []
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[Dm]\nknee = 1e-6\n")
+    code, cap = _cli([verb, "--robot", str(DATA / "branched.urdf"), "--base", "base", "--tip", "tool",
+                      "--actuators", str(bad), *extra, "--out", str(tmp_path / "o")], capsys)  # fmt: skip
+    assert code == 2
+    assert cap.err.strip() == (f"jaxhydro {verb}: {bad}: Dm names unknown joint(s) ['knee']; "
+                               "the arm's joints: ['waist', 'shoulder', 'elbow']")  # fmt: skip
