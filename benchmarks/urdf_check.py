@@ -5,13 +5,17 @@ example-robot-data`, tools of this script only): the chain from a base to a tip 
 other joint locked at 0; M, g and RNEA at random states against Pinocchio's reduced model
 (relative max error); then the default actuators and default PISMC gains on a cycloid across
 the middle 40 % of each joint's range in 3 s (joints without limits: [-pi, pi]), the max
-tracking error per joint, chattering, and the capacity check where the actuators fall short.
+tracking error per joint, chattering, and the capacity check where the actuators fall short;
+where a joint's range exceeds [-pi, pi] (a UR5's +-2 pi), also the motion across 40 % of the
+range clipped to [-pi, pi]; where the default actuators fall short, also with actuators sized
+for the motion (`Actuators.sized_for`, margin 0.6).
 
     python -m benchmarks.urdf_check    # writes benchmarks/results/urdf_check.json
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 
@@ -80,12 +84,26 @@ def check(name: str, rel: str, base: str, tip: str, rng) -> dict:
     ratio = capacity(plant, ref, 3.0).ratio
     out["capacity_ratio"] = ratio.tolist()
     if ratio.max() > 1:
-        out["tracking"] = "not run: the default actuators cannot give the torque the motion needs (capacity_ratio > 1)"
+        out["tracking"] = "the default actuators cannot give the torque the motion needs (capacity_ratio > 1)"
+        sized = jh.Plant(arm=arm, actuators=jh.Actuators.sized_for(arm, ref, margin=0.6), gravity=plant.gravity,
+                         u_max=10.0)  # fmt: skip
+        out["sized_actuators"] = dict(Dm=np.asarray(sized.actuators.Dm).tolist(), **_track(sized, ref))
         return out
-    result = jh.simulate(plant, jh.PISMC.design(plant, ref), ref, t_final=3.0)
-    out.update(status=int(result.status), max_error_mrad=(1e3 * np.asarray(result.summary.max_error)).tolist(),
-               chattering=np.asarray(result.summary.chattering).tolist())  # fmt: skip
+    out.update(_track(plant, ref))
+    if any(lo < -np.pi or hi > np.pi for lo, hi in arm.joint_limits):  # the same within [-pi, pi]
+        clipped = dataclasses.replace(arm, joint_limits=[(max(lo, -np.pi), min(hi, np.pi)) for lo, hi in arm.joint_limits])
+        ref = jh.CycloidalReference.within_limits(clipped, fraction=0.4, duration=3.0)
+        out["ranges_clipped_to_pi"] = _track(plant, ref)
     return out
+
+
+def _track(plant, ref) -> dict:
+    import jaxhydro as jh
+
+    result = jh.simulate(plant, jh.PISMC.design(plant, ref), ref, t_final=3.0)
+    return dict(motion_rad=np.asarray(ref.q_goal - ref.q_start).tolist(), status=int(result.status),
+                max_error_mrad=(1e3 * np.asarray(result.summary.max_error)).tolist(),
+                chattering=np.asarray(result.summary.chattering).tolist())  # fmt: skip
 
 
 def main() -> None:
@@ -101,8 +119,12 @@ def main() -> None:
         results[name] = dict(urdf=rel, base=base, tip=tip, what=what, **check(name, rel, base, tip, rng))
         r = results[name]
         print(f"{name}: {r['n_joints']} joints, vs Pinocchio {max(r['relative_error_vs_pinocchio'].values()):.1e}, "
-              + (f"max error {np.round(r['max_error_mrad'], 3).tolist()} mrad" if "max_error_mrad" in r
-                 else r["tracking"]))  # fmt: skip
+              + (f"max error {np.round(r['max_error_mrad'], 3).tolist()} mrad, chattering {any(r['chattering'])}"
+                 if "max_error_mrad" in r else r["tracking"])
+              + (f"; sized actuators: {np.round(r['sized_actuators']['max_error_mrad'], 3).tolist()} mrad, chattering "
+                 f"{any(r['sized_actuators']['chattering'])}" if "sized_actuators" in r else "")
+              + (f"; ranges clipped to +-pi: {np.round(r['ranges_clipped_to_pi']['max_error_mrad'], 3).tolist()} mrad, "
+                 f"chattering {any(r['ranges_clipped_to_pi']['chattering'])}" if "ranges_clipped_to_pi" in r else ""))  # fmt: skip
     doc = dict(machine=machine(), pinocchio=pinocchio.__version__, example_robot_data=version("example-robot-data"),
                robots=results)  # fmt: skip
     out = pathlib.Path(__file__).parent / "results" / "urdf_check.json"

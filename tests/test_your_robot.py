@@ -24,7 +24,7 @@ def _derivatives_by_autodiff(ref, t):
     q = lambda s: ref(s)[0]
     d1 = jax.jacfwd(q)
     d2 = jax.jacfwd(d1)
-    return d1(t), d2(t), jax.jacfwd(d2)(t)
+    return jax.jit(lambda s: (d1(s), d2(s), jax.jacfwd(d2)(s)))(t)
 
 
 def test_waypoints_interpolate_with_rest_ends_and_continuous_jerk():
