@@ -192,6 +192,8 @@ def check_limits(plant, reference, t_final: float) -> None:
     for i, name in enumerate(arm.names):
         outside = (q[:, i] < lo[i]) | (q[:, i] > hi[i])
         if outside.any():
-            k = int(np.argmax(np.maximum(lo[i] - q[:, i], q[:, i] - hi[i])))
-            raise ValueError(f"reference: joint {name!r} reaches {q[k, i]:.4g} rad at t = {float(ts[k]):.2f} s, "
-                             f"beyond its limits [{lo[i]:.4g}, {hi[i]:.4g}] rad (Arm.joint_limits)")  # fmt: skip
+            first = int(np.argmax(outside))
+            worst = int(np.argmax(np.maximum(lo[i] - q[:, i], q[:, i] - hi[i])))
+            raise ValueError(f"reference: joint {name!r} is at {q[first, i]:.4g} rad at t = {float(ts[first]):.2f} s "
+                             f"(at worst {q[worst, i]:.4g} rad), outside its limits [{lo[i]:.4g}, {hi[i]:.4g}] rad "
+                             "(Arm.joint_limits)")  # fmt: skip

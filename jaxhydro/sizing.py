@@ -15,7 +15,10 @@ table leaves out keeps docs/model.md's default::
 (the shaft torque of docs/model.md 2 along the reference, gravity, inertia, the spring and
 the gear included: what `jaxhydro.capacity` computes) stays within `margin` of what the motor
 gives, D_m P_s; and, where the valve could not pass the flow that displacement takes at the
-motion's peak speed, widens the valve's area gradient w to match.
+motion's peak speed, widens the valve's area gradient w to match. A larger D_m also stiffens
+the actuator (its hydraulic natural frequency grows with D_m), which can leave a controller
+sampled at 1 kHz too slow for it: run the motion, or check the sampled-loop margin
+(docs/model.md 8), after sizing.
 """
 
 from __future__ import annotations
@@ -40,15 +43,19 @@ def _per_joint(symbol: str, value, names: tuple[str, ...], where: str) -> np.nda
         out = np.full(n, float(DEFAULT_ACTUATOR[symbol]))
         for k, name in enumerate(names):
             if name in value:
-                out[k] = float(value[name])
+                out[k] = _number(value[name], f"{where}: {symbol}.{name}")
         return out
     if isinstance(value, (list, tuple)):
         if len(value) != n:
             raise ValueError(f"{where}: {symbol} lists {len(value)} values; the arm has {n} joints")
-        return np.asarray(value, dtype=float)
+        return np.array([_number(v, f"{where}: {symbol}[{i}]") for i, v in enumerate(value)])
+    return np.full(n, _number(value, f"{where}: {symbol}", "a number, a list or a table by joint name"))
+
+
+def _number(value, where: str, what: str = "a number") -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ValueError(f"{where}: {symbol} must be a number, a list or a table by joint name, got {value!r}")
-    return np.full(n, float(value))
+        raise ValueError(f"{where} must be {what}, got {value!r}")
+    return float(value)
 
 
 def read_symbols(path, joint_names: tuple[str, ...]) -> dict[str, np.ndarray]:

@@ -48,7 +48,10 @@ def _check_times(name: str, t: np.ndarray, at_least: int) -> None:
 
 
 def _positions(name: str, q, n_times: int) -> np.ndarray:
-    q = np.asarray(q, dtype=float)
+    try:
+        q = np.asarray(q, dtype=float)
+    except (ValueError, TypeError):
+        raise ValueError(f"{name} must be a ({n_times}, N) array of joint angles (rad): every row the same length") from None
     if q.ndim == 1:
         q = q[:, None]
     if q.ndim != 2 or q.shape[0] != n_times:
@@ -207,6 +210,8 @@ class SampledReference(PiecewiseQuintic):
             ValueError: no `t` column, no joint columns, a cell that is not a number, or the
                 constructor's errors.
         """
+        if not pathlib.Path(path).is_file():
+            raise ValueError(f"samples: no file at {str(path)!r}")
         rows = list(csv.reader(pathlib.Path(path).read_text().splitlines()))
         if not rows:
             raise ValueError(f"{path}: empty file")

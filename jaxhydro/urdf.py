@@ -50,6 +50,14 @@ def _parse(path_or_xml):
         text = path.read_bytes()
     else:
         raise TypeError(f"path_or_xml must be a file path or the URDF's XML text, got {type(path_or_xml).__name__}")
+    from lxml import etree
+
+    try:  # strictly: yourdfpy would fall back to a recovering parser and read a broken file
+        root = etree.fromstring(text, etree.XMLParser(remove_blank_text=True))
+    except etree.XMLSyntaxError as e:
+        raise URDFError(f"path_or_xml: not well-formed XML ({e})") from None
+    if root.tag != "robot":
+        raise URDFError(f"path_or_xml: a URDF's root element is <robot>, got <{root.tag}>")
     kwargs = dict(build_scene_graph=False, load_meshes=False, build_collision_scene_graph=False,
                   load_collision_meshes=False)  # fmt: skip
     try:

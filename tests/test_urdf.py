@@ -84,7 +84,7 @@ def test_bad_chains_are_named(kwargs, match):
 def test_bad_sources_are_named():
     with pytest.raises(URDFError, match="no URDF file at"):
         jh.Arm.from_urdf(DATA / "missing.urdf", "a", "b")
-    with pytest.raises(URDFError, match="not a readable URDF"):
+    with pytest.raises(URDFError, match="not well-formed XML"):
         jh.Arm.from_urdf("<robot name='x'><link name='a'/><joint", "a", "b")
 
 

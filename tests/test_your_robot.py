@@ -86,7 +86,7 @@ def test_reference_beyond_a_joint_limit_is_refused_before_compiling():
     plant = jh.Plant(arm=arm, actuators=jh.Actuators.uniform(3), gravity=np.array([0.0, 0.0, -9.81]), u_max=10.0)
     ref = jh.WaypointReference([0, 1], [[0, 0, 0], [0.5, 2.4, 0]])  # shoulder's limits: [-2, 2]
     ctl = jh.PISMC.design(plant, ref)
-    with pytest.raises(ValueError, match="joint 'shoulder' reaches 2.4 rad at t = 1.00 s, beyond its limits"):
+    with pytest.raises(ValueError, match=r"joint 'shoulder' is at 2.00\d* rad at t = 0.\d\d s \(at worst 2.4 rad\), outside its limits \[-2, 2\]"):
         jh.simulate(plant, ctl, ref, t_final=1.5)
     inside = jh.CycloidalReference.within_limits(arm, fraction=0.4)
     np.testing.assert_allclose(inside.q_goal - inside.q_start, [2.4, 1.6, 2.0])
@@ -211,5 +211,22 @@ def test_every_verb_takes_the_robot_options(verb, capsys, tmp_path):
     code, cap = _cli([verb, "--robot", str(DATA / "branched.urdf"), "--base", "base", "--tip", "tool",
                       "--actuators", str(bad), *extra, "--out", str(tmp_path / "o")], capsys)  # fmt: skip
     assert code == 2
-    assert cap.err.strip() == (f"jaxhydro {verb}: {bad}: Dm names unknown joint(s) ['knee']; "
+    assert cap.err.strip() == (f"jaxhydro {verb}: --actuators {bad}: Dm names unknown joint(s) ['knee']; "
                                "the arm's joints: ['waist', 'shoulder', 'elbow']")  # fmt: skip
+
+
+def test_bad_files_name_themselves(tmp_path):
+    broken = tmp_path / "broken.urdf"
+    broken.write_text((DATA / "branched.urdf").read_text().replace("</robot>", ""))
+    with pytest.raises(ValueError, match="not well-formed XML"):
+        jh.Arm.from_urdf(broken, "base", "tool")
+    with pytest.raises(ValueError, match="root element is <robot>, got <sdf>"):
+        jh.Arm.from_urdf("<sdf/>", "a", "b")
+    bad = tmp_path / "act.toml"
+    bad.write_text("[Dm]\nwaist = [1, 2]\n")
+    with pytest.raises(ValueError, match=r"Dm.waist must be a number, got \[1, 2\]"):
+        jh.Actuators.from_file(bad, ("waist", "shoulder", "elbow"))
+    with pytest.raises(ValueError, match="waypoints must be a \\(3, N\\) array"):
+        jh.WaypointReference([0, 1, 2], [[0, 0], [1], [2, 2]])
+    with pytest.raises(ValueError, match="samples: no file at"):
+        jh.SampledReference.from_csv(tmp_path / "none.csv")

@@ -22,8 +22,9 @@ MARKER = "config.json"  # what a started study leaves in its folder
 def add_parser(sub) -> None:
     m = sub.add_parser(
         "montecarlo",
-        help="robustness study: the default arm under sampled payload and hydraulic parameters",
-        description="Monte Carlo over plant parameters: every controller designed once on the nominal default arm, "
+        help="robustness study: an arm (the default, or --robot) under sampled payload and hydraulic parameters",
+        description="Monte Carlo over plant parameters: every controller designed once on the nominal arm (the "
+        "default 3-DOF arm, or your own with --robot), "
         "every sample runs the paper's closed loop (chunked, sharded over all local devices, results written per "
         "chunk). Then the worst case by gradient and the sensitivity ranking. Writes OUT/summary.json, "
         "OUT/samples.csv (one row per sample), OUT/chunks/*.npz, OUT/envelope.npz and figures. On a real loop "

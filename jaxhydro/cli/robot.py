@@ -23,7 +23,8 @@ def add_robot(p) -> None:
                    "by joint name; the rest keep their defaults")  # fmt: skip
     g.add_argument("--size-actuators", type=_margin, metavar="MARGIN",
                    help="enlarge each motor's displacement D_m (and the valve's w where the flow needs it) so that the "
-                   "motion's peak torque stays within MARGIN x D_m P_s, in (0, 1]; prints what it chose")  # fmt: skip
+                   "motion's peak torque stays within MARGIN x D_m P_s, in (0, 1], starting from --actuators' values; "
+                   "prints what it chose")  # fmt: skip
     g.add_argument("--trajectory", metavar="FILE",
                    help='the motion: waypoints.json ({"times": [s...], "waypoints": [[rad per joint]...]}), a '
                    'cycloid.json ({"q_start": [...], "q_goal": [...], "duration": s}) or samples.csv (columns t, '
@@ -48,10 +49,12 @@ def _arm(args):
     missing = [f"--{f}" for f in ("base", "tip") if getattr(args, f) is None]
     if missing:
         raise ValueError(f"--robot needs {' and '.join(missing)} LINK (the chain's first and last link)")
+    if not pathlib.Path(args.robot).is_file():
+        raise ValueError(f"--robot {args.robot}: no such file")
     try:
         return Arm.from_urdf(args.robot, args.base, args.tip)
     except ValueError as exc:
-        raise ValueError(f"--robot {args.robot}: {exc}") from None
+        raise ValueError(f"--robot {args.robot}: {str(exc).removeprefix('path_or_xml: ')}") from None
 
 
 def read_trajectory(path, arm):
@@ -67,29 +70,33 @@ def read_trajectory(path, arm):
     Raises:
         ValueError: a missing or unreadable file, or a motion that does not fit the arm.
     """
-    from .. import CycloidalReference, SampledReference, WaypointReference
-
     path = pathlib.Path(path)
     if not path.is_file():
         raise ValueError(f"--trajectory: no file at {str(path)!r}")
-    if path.suffix == ".csv":
-        ref = SampledReference.from_csv(path, joint_names=arm.joint_names)
-    else:
-        try:
-            doc = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"--trajectory {path}: not valid JSON ({exc})") from None
-        keys = set(doc) if isinstance(doc, dict) else set()
-        if keys == {"times", "waypoints"}:
-            ref = WaypointReference(doc["times"], doc["waypoints"])
-        elif keys == {"q_start", "q_goal", "duration"}:
-            ref = CycloidalReference(**doc)
-        else:
-            raise ValueError(f"--trajectory {path}: expected {{\"times\", \"waypoints\"}} or "
-                             f"{{\"q_start\", \"q_goal\", \"duration\"}}, got keys {sorted(keys)}")  # fmt: skip
+    try:
+        ref = _motion(path, arm)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"--trajectory {path}: {exc}") from None
     if ref.n_joints != arm.n_joints:
         raise ValueError(f"--trajectory {path}: {ref.n_joints} joints, the arm has {arm.n_joints}")
     return ref
+
+
+def _motion(path: pathlib.Path, arm):
+    from .. import CycloidalReference, SampledReference, WaypointReference
+
+    if path.suffix == ".csv":
+        return SampledReference.from_csv(path, joint_names=arm.joint_names)
+    try:
+        doc = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"not valid JSON ({exc})") from None
+    keys = set(doc) if isinstance(doc, dict) else set()
+    if keys == {"times", "waypoints"}:
+        return WaypointReference(doc["times"], doc["waypoints"])
+    if keys == {"q_start", "q_goal", "duration"}:
+        return CycloidalReference(**doc)
+    raise ValueError(f'expected {{"times", "waypoints"}} or {{"q_start", "q_goal", "duration"}}, got keys {sorted(keys)}')
 
 
 def setup(args):
@@ -120,12 +127,14 @@ def setup(args):
         reference = CycloidalReference.within_limits(arm, fraction=0.4, duration=3.0)
     if not any(getattr(args, f) is not None for f in ("robot", "actuators", "size_actuators")):
         return default_plant(), reference
-    symbols = {} if args.actuators is None else read_symbols(args.actuators, arm.names)
+    try:
+        symbols = {} if args.actuators is None else read_symbols(args.actuators, arm.names)
+        actuators = Actuators.uniform(arm.n_joints, **symbols)
+    except ValueError as exc:
+        raise ValueError(f"--actuators {args.actuators}: {str(exc).removeprefix(f'{args.actuators}: ')}") from None
     if args.size_actuators is not None:
         sizing = size_for(arm, reference, margin=args.size_actuators, **symbols)
         print(sizing.summary())
         actuators = sizing.actuators
-    else:
-        actuators = Actuators.uniform(arm.n_joints, **symbols)
     gravity = np.array([0.0, 0.0, -GRAVITY])
     return Plant(arm=arm, actuators=actuators, gravity=gravity, u_max=10.0), reference

@@ -14,8 +14,8 @@ def add_parser(sub) -> None:
         "simulate", help="one closed-loop run: figures, run.csv and summary.json",
         description="Simulate one closed-loop run (PISMC or IJC) on the default arm or a URDF arm, the paper's motion "
         "or one's own, the ideal loop or the real one. Writes OUT/run.csv (columns t, q_1..q_N, q_ref_1..q_ref_N, "
-        "u_1..u_N in V, pl_1..pl_N in Pa: one row per control period), OUT/summary.json and figures of the tracking, "
-        "the errors, the inputs and the load pressures.",
+        "u_1..u_N in V, pl_1..pl_N in Pa: one row per control period), OUT/summary.json and three figures: the "
+        "tracking, the errors, and the inputs beside the load pressures.",
     )  # fmt: skip
     options.add_out(s, "simulate_out", "run.csv, summary.json and the figures")
     s.add_argument("--controller", type=options.controller, default="pismc", help="pismc or ijc (default: %(default)s)")
@@ -69,7 +69,9 @@ def run(args) -> int:
         status=Status(int(result.status)).name.lower(), t_stop_s=float(result.t_stop), joints=names,
         max_error_rad=np.asarray(s.max_error).tolist(), rms_error_rad=np.asarray(s.rms_error).tolist(),
         peak_load_pressure_pa=np.asarray(s.peak_load_pressure).tolist(),
-        chattering=np.asarray(s.chattering).tolist(), robot=args.robot, trajectory=args.trajectory,
+        chattering=np.asarray(s.chattering).tolist(), robot=args.robot, base=args.base, tip=args.tip,
+        actuators=args.actuators, size_actuators=args.size_actuators,
+        trajectory=args.trajectory or ("the paper's motion" if args.robot is None else "40 % of each joint's range"),
     )  # fmt: skip
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     runs = {args.controller.upper(): result}
@@ -80,5 +82,9 @@ def run(args) -> int:
                                   p_supply=float(np.max(plant.actuators.Ps)))  # fmt: skip
     print(f"{summary['status']} at t = {summary['t_stop_s']:.3f} s; max error per joint (mrad): "
           + ", ".join(f"{n} {e * 1e3:.3f}" for n, e in zip(names, summary["max_error_rad"])))  # fmt: skip
+    chattering = [n for n, c in zip(names, summary["chattering"]) if c]
+    if chattering:
+        print(f"the input chatters on {', '.join(chattering)} (summary.json's chattering; fig_inputs.png): slower "
+              "poles, a smaller gamma_2 or a slower motion help (docs/guides/tuning.md)")  # fmt: skip
     print(f"written to {out}/ (run.csv, summary.json, fig_tracking.png, fig_errors.png, fig_inputs.png)")
     return 0 if result.status == Status.FINISHED else 1
