@@ -65,8 +65,21 @@ class AbstractReference(eqx.Module):
 
     @property
     def end_time(self):
-        """When the motion ends (s): from then on q holds still."""
+        """When the motion ends (s): from then on q holds still (by default the last
+        breakpoint; a subclass without breakpoints should say)."""
         return jnp.max(self.breakpoints, initial=0.0)
+
+    def time_scaled(self, factor: float) -> AbstractReference:
+        """The same motion in `factor` times its time (q_new(t) = q(t / factor)): a study's
+        "faster" condition. A subclass that cannot be rescaled leaves this out.
+
+        Arguments:
+            factor: > 0; below 1 is faster.
+
+        Returns:
+            The rescaled reference.
+        """
+        raise NotImplementedError(f"{type(self).__name__} cannot be rescaled in time")
 
     @eqx.filter_jit
     def motor_state(self, t, n_g):
@@ -113,7 +126,8 @@ class CycloidalReference(AbstractReference):
     @classmethod
     def within_limits(cls, arm, fraction: float = 0.4, duration: float = 3.0) -> CycloidalReference:
         """The cycloid across the middle `fraction` of each joint's range (`arm.joint_limits`;
-        a joint without limits, or an arm without them, takes [-pi, pi]).
+        a joint without limits, or an arm without them, takes [-pi, pi]; a one-sided limit
+        takes the range of 2 pi from it).
 
         Arguments:
             arm: the `Arm`.
@@ -127,7 +141,10 @@ class CycloidalReference(AbstractReference):
 
         _checks.check_range("fraction", fraction, lo=0.0, lo_open=True, hi=1.0)
         limits = np.asarray(arm.joint_limits or [(-np.inf, np.inf)] * arm.n_joints, dtype=float)
-        limits = np.where(np.isfinite(limits), limits, [-np.pi, np.pi])
+        lo, hi = limits.T
+        lo, hi = np.where(np.isfinite(lo), lo, np.where(np.isfinite(hi), hi - 2 * np.pi, -np.pi)), \
+            np.where(np.isfinite(hi), hi, np.where(np.isfinite(lo), lo + 2 * np.pi, np.pi))
+        limits = np.stack([lo, hi], axis=1)  # a missing side: 2 pi from the other, or +-pi
         mid, span = limits.mean(axis=1), limits[:, 1] - limits[:, 0]
         return cls(mid - 0.5 * fraction * span, mid + 0.5 * fraction * span, duration)
 
@@ -145,6 +162,10 @@ class CycloidalReference(AbstractReference):
     def end_time(self):
         """tau, s."""
         return self.duration
+
+    def time_scaled(self, factor: float) -> CycloidalReference:
+        """The same cycloid in `factor` times its duration."""
+        return CycloidalReference(self.q_start, self.q_goal, factor * self.duration)
 
     # Both evaluations are jitted: called eagerly (a design, the initial state, a study's
     # times), each of their operations would otherwise compile a program of its own for

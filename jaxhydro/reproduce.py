@@ -43,10 +43,10 @@ CONTINUOUS = dict(mode="continuous", rtol=1e-9, atol=1e-9)  # the check of the s
 CONTINUOUS_CHECK = "sampled vs continuous < 10 % of PISMC's max error, 0 and 10 kg"
 
 
-def _batched(plant, controller, reference, payloads, **kw):
+def _batched(plant, controller, reference, payloads, t_final=T_FINAL, **kw):
     """One rollout per payload. A loop, not vmap: the payload is a traced leaf, so
     one compiled rollout serves every payload and compiling dominates here."""
-    return [simulate(plant.with_payload(xi), controller, reference, T_FINAL, DT, **kw) for xi in payloads]
+    return [simulate(plant.with_payload(xi), controller, reference, t_final, DT, **kw) for xi in payloads]
 
 
 def _f(x):
@@ -140,11 +140,11 @@ def _checks(runs, gap, ps) -> dict:
     }  # fmt: skip
 
 
-def _report(kw, runs, bounds, worst, g_cert, g_paper, hitting, gap, checks, motion) -> dict:
+def _report(kw, runs, bounds, worst, g_cert, g_paper, hitting, gap, checks, motion, t_final=T_FINAL) -> dict:
     """report.json, but for its "seconds"."""
     rms = lambda name, i: np.asarray(runs[name][i].summary.rms_error)
     return dict(
-        setup=dict(motion=motion, t_final_s=T_FINAL, dt_s=DT, payloads_kg=list(PAYLOADS),
+        setup=dict(motion=motion, t_final_s=t_final, dt_s=DT, payloads_kg=list(PAYLOADS),
                    pismc=kw["pismc"] or dict(poles=[-80, -100, -120], gammas=[1e3, 1e5, 1e5], delta=2e4),
                    ijc=kw["ijc"] or dict(poles=[-70, -87.5, -105])),
         runs={name: {f"{xi:.0f}kg": _summary(runs[name][i]) for i, xi in enumerate(PAYLOADS)} for name in runs},
@@ -214,6 +214,28 @@ def skipped_checks(loop: Loop) -> dict:
     return {CONTINUOUS_CHECK: f"it needs the continuous-time rollout, which cannot run {listed}"}
 
 
+def _analysis(plant, rig, ref, ctrls, runs, pismc_gains, real, skipped, t_final, log):
+    """The uncertainty bounds and certified gammas (docs/model.md 4-5), the certified run (added
+    to `ctrls` and `runs` where the gammas are finite) and the sampled against continuous gap."""
+    payloads = np.linspace(0, 10, 11)
+    bounds = design.uncertainty_bounds(plant, ctrls["PISMC"], ref, payloads=payloads)
+    worst = design.uncertainty_bounds(plant, ctrls["PISMC"], ref, payloads=payloads, signs="all")
+    g_cert = design.certified_gammas(ctrls["PISMC"], bounds)
+    g_paper = design.certified_gammas(ctrls["PISMC"], bounds, paper=True)
+    if np.all(np.isfinite(np.asarray(g_cert))):
+        ctrls["PISMC certified"] = PISMC.design(plant, ref, **{**pismc_gains, "gammas": g_cert})
+        runs["PISMC certified"] = _batched(rig, ctrls["PISMC certified"], ref, PAYLOADS, t_final, **real)
+        log("bounds and certified run done")
+    else:  # mu <= 0 somewhere on the payload range: no finite gamma satisfies (35)
+        log("the uncertainty bounds certify no finite gammas on this arm (mu <= 0): no certified run")
+    gap = None
+    if not skipped:  # sampled against continuous (boundary layer, adaptive Tsit5)
+        cont = _batched(rig, ctrls["PISMC"], ref, PAYLOADS, t_final, **CONTINUOUS)
+        gap = [float(np.max(np.abs(np.asarray(s.q) - np.asarray(c.q)))) for s, c in zip(runs["PISMC"], cont)]
+        log("continuous-time check done")
+    return bounds, worst, g_cert, g_paper, gap
+
+
 def _motion(reference) -> dict:
     """The motion as report.json records it: a cycloid's ends and duration, else its kind."""
     if isinstance(reference, CycloidalReference):
@@ -236,7 +258,8 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None, loop: Loo
             report.json's "loop" with the loop file (`Loop.to_dict`).
         plant: the nominal plant, without payload (default: `default_plant()`; your own arm:
             docs/guides/your-robot.md). The runs carry 0 and 10 kg at its tool.
-        reference: the motion (default: the paper's cycloid, `PAPER_MOTION`).
+        reference: the motion (default: the paper's cycloid, `PAPER_MOTION`); the runs last
+            3 s, or 1 s past the motion's end where that is later.
 
     Returns:
         The report (as written to report.json).
@@ -255,6 +278,7 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None, loop: Loo
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     ref = CycloidalReference(**PAPER_MOTION) if reference is None else reference
+    t_final = T_FINAL if reference is None else max(T_FINAL, float(ref.end_time) + 1.0)  # 1 s to settle, as the paper's
     custom = plant is not None
     plant = default_plant(payload=0.0) if plant is None else plant  # the nominal model the controllers are designed on
     ctrls = _design(plant, ref, kw)
@@ -263,12 +287,12 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None, loop: Loo
     arm = f"a {plant.n_joints}-DOF arm ({', '.join(plant.arm.names)})" if custom else "default 3-DOF arm"
     log(f"jaxhydro reproduce: {arm}, {'paper' if reference is None else 'your'} motion, 1 kHz sampled loop, RK4 plant steps"
         + ("" if loop.ideal else f"; real loop: {loop.describe()}"))  # fmt: skip
-    sampled, continuous = dict(t_final=T_FINAL, dt=DT, **real), dict(t_final=T_FINAL, dt=DT, **CONTINUOUS)
+    sampled, continuous = dict(t_final=t_final, dt=DT, **real), dict(t_final=t_final, dt=DT, **CONTINUOUS)
     first = rig.with_payload(PAYLOADS[0])  # as _batched passes it
     compile_ahead([(first, c, ref, sampled) for c in ctrls.values()]
                   + ([] if skipped else [(first, ctrls["PISMC"], ref, continuous)]))  # fmt: skip
     log(f"  rollout programs compiled ({time.perf_counter() - start:.1f} s)")
-    runs = {name: _batched(rig, c, ref, PAYLOADS, **real) for name, c in ctrls.items()}
+    runs = {name: _batched(rig, c, ref, PAYLOADS, t_final, **real) for name, c in ctrls.items()}
     log(f"  closed-loop runs done ({time.perf_counter() - start:.1f} s)")
     # the figures drawn on a thread of their own meanwhile: the analysis below is mostly XLA's
     # compiling and running, which releases Python's lock
@@ -276,24 +300,8 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None, loop: Loo
     drawn = figures.submit(_figures, out, dict(runs), rig)
     figures.shutdown(wait=False)
 
-    # uncertainty bounds and certified gammas (docs/model.md 4-5)
-    bounds = design.uncertainty_bounds(plant, ctrls["PISMC"], ref, payloads=np.linspace(0, 10, 11))
-    worst = design.uncertainty_bounds(plant, ctrls["PISMC"], ref, payloads=np.linspace(0, 10, 11), signs="all")
-    g_cert = design.certified_gammas(ctrls["PISMC"], bounds)
-    g_paper = design.certified_gammas(ctrls["PISMC"], bounds, paper=True)
-    if np.all(np.isfinite(np.asarray(g_cert))):
-        ctrls["PISMC certified"] = PISMC.design(plant, ref, **{**kw["pismc"], "gammas": g_cert})
-        runs["PISMC certified"] = _batched(rig, ctrls["PISMC certified"], ref, PAYLOADS, **real)
-        log(f"  bounds and certified run done ({time.perf_counter() - start:.1f} s)")
-    else:  # mu <= 0 somewhere on the payload range: no finite gamma satisfies (35)
-        log("  the uncertainty bounds certify no finite gammas on this arm (mu <= 0): no certified run")
-
-    gap = None
-    if not skipped:  # sampled against continuous (boundary layer, adaptive Tsit5)
-        cont = _batched(rig, ctrls["PISMC"], ref, PAYLOADS, **CONTINUOUS)
-        gap = [float(np.max(np.abs(np.asarray(s.q) - np.asarray(c.q)))) for s, c in zip(runs["PISMC"], cont)]
-        log(f"  continuous-time check done ({time.perf_counter() - start:.1f} s)")
-
+    bounds, worst, g_cert, g_paper, gap = _analysis(plant, rig, ref, ctrls, runs, kw["pismc"], real, skipped,
+                                                    t_final, lambda m: log(f"  {m} ({time.perf_counter() - start:.1f} s)"))  # fmt: skip
     hitting = {
         name: [design.hitting_report(rig.with_payload(xi), ctrls[name], ref, r) for xi, r in zip(PAYLOADS, runs[name])]
         for name in ("PISMC", "PISMC unit-vector", "PISMC certified") if name in ctrls
@@ -303,7 +311,7 @@ def run(out_dir="reproduce_out", log=print, gains: dict | None = None, loop: Loo
     drawn.result()  # (re-raises what drawing raised)
 
     checks = _checks(runs, gap, float(plant.actuators.Ps[0]))
-    report = _report(kw, runs, bounds, worst, g_cert, g_paper, hitting, gap, checks, _motion(ref))
+    report = _report(kw, runs, bounds, worst, g_cert, g_paper, hitting, gap, checks, _motion(ref), t_final)
     if not loop.ideal:
         report["loop"] = dict(file=loop.to_dict(), description=loop.describe(), skipped_checks=skipped)
     report["seconds"] = dict(runs_and_analysis=elapsed_runs, total=time.perf_counter() - start)

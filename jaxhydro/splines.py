@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import csv
 import pathlib
+import warnings
 
 import equinox as eqx
 import jax.numpy as jnp
@@ -95,6 +96,13 @@ class PiecewiseQuintic(AbstractReference):
     @property
     def end_time(self):
         return self.breaks[-1]
+
+    def time_scaled(self, factor: float):
+        """The same motion in `factor` times its time: breaks x factor, the coefficient of
+        (t - break)^p / factor^p."""
+        powers = jnp.asarray(factor, self.coefficients.dtype) ** jnp.arange(DEGREE + 1)
+        return eqx.tree_at(lambda r: (r.breaks, r.coefficients), self,
+                           (self.breaks * factor, self.coefficients / powers[None, :, None]))  # fmt: skip
 
     @eqx.filter_jit
     def __call__(self, t):
@@ -192,6 +200,11 @@ class SampledReference(PiecewiseQuintic):
                              f"(the samples are {np.diff(t).max():g} s apart at most): raise knot_spacing")  # fmt: skip
         spline = make_lsq_spline(t, q, knots, k=DEGREE)
         self.breaks, self.coefficients = _piecewise(spline)
+        ends = np.abs(np.stack([spline(t[0], nu=1), spline(t[-1], nu=1)])).max(axis=1)
+        if np.any(ends > 1e-3):
+            warnings.warn(f"SampledReference: the samples start and end at speeds up to {ends.max():.3g} rad/s; "
+                          "outside them the reference holds still, so its speed jumps there (start and end the "
+                          "samples at rest, or simulate within their span)", stacklevel=2)  # fmt: skip
 
     @classmethod
     def from_csv(cls, path, knot_spacing: float = 0.05, joint_names=None) -> SampledReference:

@@ -178,6 +178,8 @@ def arm_fields(path_or_xml, base: str, tip: str) -> dict:
         raise URDFError(f"the chain from {base!r} to {tip!r} has no revolute or continuous joint")
     origin, rotation, axis, mass, com, inertia = [], [], [], [], [], []
     to_next = np.eye(4)  # the previous chain link's frame (the base's) to the next joint
+    for k in path[: path.index(chain[0])]:  # fixed joints between the base and the first chain joint
+        to_next = to_next @ _origin(k)
     nexts = chain[1:] + [None]
     for j, following in zip(chain, nexts):
         start = to_next @ _origin(j)

@@ -1,6 +1,7 @@
 """One's own robot: reference motions through waypoints and samples, actuator files and
 sizing, joint limits, and the CLI's robot options."""
 
+import dataclasses
 import json
 import pathlib
 import re
@@ -49,7 +50,8 @@ def test_sampled_reference_recovers_a_smooth_motion():
     t = np.linspace(0.0, 2.0, 2001)
     truth = lambda s: (np.sin(2 * s), -np.cos(s))
     noise = np.random.default_rng(0).normal(scale=1e-5, size=(t.size, 2))
-    ref = jh.SampledReference(t, np.stack(truth(t), axis=1) + noise)
+    with pytest.warns(UserWarning, match="its speed jumps there"):  # sin(2t) starts at 2 rad/s
+        ref = jh.SampledReference(t, np.stack(truth(t), axis=1) + noise)
     inner = jnp.linspace(0.2, 1.8, 41)
     q, qd, qdd, _ = jax.vmap(ref)(inner)
     s = np.asarray(inner)
@@ -230,3 +232,28 @@ def test_bad_files_name_themselves(tmp_path):
         jh.WaypointReference([0, 1, 2], [[0, 0], [1], [2, 2]])
     with pytest.raises(ValueError, match="samples: no file at"):
         jh.SampledReference.from_csv(tmp_path / "none.csv")
+
+
+def test_time_scaled_motions_and_the_faster_condition():
+    """time_scaled(f) is q(t / f) with its derivatives; a tuning's "faster" condition uses it
+    for any motion that has it."""
+    from jaxhydro.studies.tuning.evaluation import unseen_conditions
+
+    ref = jh.WaypointReference([0.0, 0.8, 2.0], [[0.0, 0.1], [0.5, -0.2], [0.3, 0.4]])
+    fast = ref.time_scaled(0.9)
+    for t in (0.3, 1.1, 1.7):
+        for p, (a, b) in enumerate(zip(fast(t), ref(t / 0.9))):
+            np.testing.assert_allclose(a, np.asarray(b) / 0.9**p, rtol=1e-12, atol=1e-12)
+    assert float(fast.end_time) == pytest.approx(1.8)
+    conditions = unseen_conditions(ref, jh.Uncertainty.paper_default())
+    assert float(conditions["faster"][1].end_time) == pytest.approx(1.8)
+    cycloid = jh.CycloidalReference([0.0], [1.0], 2.0).time_scaled(0.5)
+    assert float(cycloid.duration) == 1.0
+
+
+def test_within_limits_with_one_sided_limits():
+    arm = jh.Arm.planar([0.5, 0.4], [1.0, 1.0])
+    arm = dataclasses.replace(arm, joint_limits=[(-np.inf, -4.0), (1.0, np.inf)])
+    ref = jh.CycloidalReference.within_limits(arm, fraction=0.5)
+    np.testing.assert_allclose(ref.q_start, [-4.0 - 1.5 * np.pi, 1.0 + 0.5 * np.pi])
+    np.testing.assert_allclose(ref.q_goal, [-4.0 - 0.5 * np.pi, 1.0 + 1.5 * np.pi])

@@ -110,7 +110,7 @@ def run(args) -> int:
             raise ValueError(f"--gains given for {sorted(unused)}, which --controllers does not run")
         if not args.controllers:
             raise ValueError("--controllers must name at least one controller")
-        plant, reference = robot.setup(args)
+        plant, reference = robot.setup(args, payload=robot.heaviest_payload(args.uncertainty))
         loop = options.loop_from(args, plant)
         diff = options.loop_resume_problem(args.out, loop, MARKER) if args.resume else None
         if diff:

@@ -27,11 +27,12 @@ def add_parser(sub) -> None:
 
 def run(args) -> int:
     from .. import reproduce
+    from ..reproduce import PAYLOADS
 
     given = options.by_controller(args.gains)
     try:
         reproduce.check_gains(given)
-        plant, reference = robot.setup(args)
+        plant, reference = robot.setup(args, payload=max(PAYLOADS))
         loop = options.loop_from(args, plant)
     except ValueError as exc:
         print(f"jaxhydro reproduce: {exc}", file=sys.stderr)

@@ -11,6 +11,8 @@ from __future__ import annotations
 import json
 import pathlib
 
+import numpy as np
+
 
 def add_robot(p) -> None:
     g = p.add_argument_group("your own robot", "an arm from a URDF, its actuators and its motion (docs/guides/"
@@ -23,8 +25,8 @@ def add_robot(p) -> None:
                    "by joint name; the rest keep their defaults")  # fmt: skip
     g.add_argument("--size-actuators", type=_margin, metavar="MARGIN",
                    help="enlarge each motor's displacement D_m (and the valve's w where the flow needs it) so that the "
-                   "motion's peak torque stays within MARGIN x D_m P_s, in (0, 1], starting from --actuators' values; "
-                   "prints what it chose")  # fmt: skip
+                   "motion's peak torque, at the heaviest payload the verb runs, stays within MARGIN x D_m P_s, in (0, 1], "
+                   "starting from --actuators' values; prints what it chose")  # fmt: skip
     g.add_argument("--trajectory", metavar="FILE",
                    help='the motion: waypoints.json ({"times": [s...], "waypoints": [[rad per joint]...]}), a '
                    'cycloid.json ({"q_start": [...], "q_goal": [...], "duration": s}) or samples.csv (columns t, '
@@ -99,11 +101,21 @@ def _motion(path: pathlib.Path, arm):
     raise ValueError(f'expected {{"times", "waypoints"}} or {{"q_start", "q_goal", "duration"}}, got keys {sorted(keys)}')
 
 
-def setup(args):
+def heaviest_payload(uncertainty) -> float:
+    """The largest payload an uncertainty spec draws (kg; the paper's box: 10), what
+    --size-actuators sizes a study's actuators for."""
+    from ..studies.uncertainty import Uncertainty
+
+    dist = (uncertainty or Uncertainty.paper_default()).dists.get("payload")
+    return 0.0 if dist is None or dist.relative else float(np.max(dist.support()[1]))
+
+
+def setup(args, payload: float = 0.0):
     """The nominal plant and the reference motion of the parsed robot options.
 
     Arguments:
         args: the parsed command line (a verb with `add_robot`).
+        payload: the payload --size-actuators sizes for, kg (the heaviest the verb runs).
 
     Returns:
         (plant, reference): a `jaxhydro.Plant` without payload and the motion.
@@ -111,8 +123,6 @@ def setup(args):
     Raises:
         ValueError: one line naming the option and what is wrong.
     """
-    import numpy as np
-
     from .. import Actuators, CycloidalReference, Plant, default_plant
     from ..arm import GRAVITY
     from ..reproduce import PAPER_MOTION
@@ -133,7 +143,7 @@ def setup(args):
     except ValueError as exc:
         raise ValueError(f"--actuators {args.actuators}: {str(exc).removeprefix(f'{args.actuators}: ')}") from None
     if args.size_actuators is not None:
-        sizing = size_for(arm, reference, margin=args.size_actuators, **symbols)
+        sizing = size_for(arm, reference, payload=payload, margin=args.size_actuators, **symbols)
         print(sizing.summary())
         actuators = sizing.actuators
     gravity = np.array([0.0, 0.0, -GRAVITY])

@@ -49,7 +49,7 @@ def run(args) -> int:
     from ..studies import parameters
 
     try:
-        plant, reference = robot.setup(args)
+        plant, reference = robot.setup(args, payload=args.payload)
         loop = options.loop_from(args, plant)
         if args.gains is not None and args.gains["controller"] != args.controller:
             raise ValueError(f"--gains holds {args.gains['controller']} gains; --controller is {args.controller}")

@@ -149,7 +149,7 @@ def run(args) -> int:
 
     try:
         _check(args)
-        plant, reference = robot.setup(args)
+        plant, reference = robot.setup(args, payload=robot.heaviest_payload(args.uncertainty))
         loop = options.loop_from(args, plant)
         diff = options.loop_resume_problem(args.out, loop, MARKER) if args.resume else None
         if diff:

@@ -23,6 +23,7 @@ HERE = pathlib.Path(__file__).parent
 CASES = {
     "rotated_chain": ("rotated_chain.urdf", "base", ["j1", "j2", "j3", "j4"], "tool"),
     "branched": ("branched.urdf", "base", ["waist", "shoulder", "elbow"], "tool"),
+    "wall_mounted": ("wall_mounted.urdf", "world", ["j1", "j2"], "tip"),  # a fixed, tilted mount first
     "six_dof": ("six_dof.urdf", "base_link", [f"{n}_joint" for n in ("shoulder_pan", "shoulder_lift", "elbow", "wrist_1",
                                                         "wrist_2", "wrist_3")], "tool0"),
 }  # fmt: skip

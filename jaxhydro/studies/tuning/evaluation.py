@@ -22,13 +22,13 @@ def unseen_conditions(reference, uncertainty) -> dict:
     (0.6-0.9 x the low end): how the gains hold across valve bandwidths.
 
     Arguments:
-        reference: the tuned motion (a `CycloidalReference`).
+        reference: the tuned motion (its `time_scaled(0.9)` is the "faster" condition, left
+            out where the motion cannot be rescaled).
         uncertainty: the tuning box.
 
     Returns:
         name -> (description, reference, uncertainty).
     """
-    from ...reference import CycloidalReference
     from ..uncertainty import Uncertainty, Uniform
 
     d = uncertainty.dists
@@ -40,9 +40,12 @@ def unseen_conditions(reference, uncertainty) -> dict:
                              "valve_high": (0.98 * hi, 1.02 * hi), "valve_slower": (0.6 * lo, 0.9 * lo)}.items():  # fmt: skip
             valves[name] = (f"omega_v uniform {a:.4g}-{b:.4g}{unit}", reference,
                             Uncertainty({**d, "omega_v": Uniform(a, b, relative=rel, per_joint=d["omega_v"].per_joint)}))  # fmt: skip
+    try:
+        faster = {"faster": ("the motion in 90 % of its time", reference.time_scaled(0.9), uncertainty)}
+    except NotImplementedError:  # a motion of one's own that cannot be rescaled
+        faster = {}
     return {
-        "faster": ("the motion in 90 % of its time", CycloidalReference(reference.q_start, reference.q_goal,
-                                                                          0.9 * reference.duration), uncertainty),
+        **faster,
         "heavier": ("payload uniform 10-15 kg", reference, Uncertainty({**d, "payload": Uniform(10.0, 15.0)})),
         "weaker": ("Ps and beta_e uniform 0.75-0.9 x nominal", reference,
                    Uncertainty({**d, "Ps": Uniform(0.75, 0.9, relative=True),
