@@ -83,7 +83,7 @@ def test_sampled_reference_bad_times(t, match):
         jh.SampledReference(t, np.zeros((t.size, 2)))
 
 
-def test_reference_beyond_a_joint_limit_is_refused_before_compiling():
+def test_reference_beyond_a_joint_limit_is_refused_by_name():
     arm = jh.Arm.from_urdf(**BRANCHED)
     plant = jh.Plant(arm=arm, actuators=jh.Actuators.uniform(3), gravity=np.array([0.0, 0.0, -9.81]), u_max=10.0)
     ref = jh.WaypointReference([0, 1], [[0, 0, 0], [0.5, 2.4, 0]])  # shoulder's limits: [-2, 2]
