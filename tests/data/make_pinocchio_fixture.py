@@ -8,7 +8,7 @@ script, not a dependency of jaxhydro):
 Each case names a URDF, its root link (the arm's base), the chain's joints (base to tip) and the tip link. Every other joint
 is locked at 0 (`buildReducedModel`), the payload is a point mass at the tip frame's origin,
 gravity is -9.81 along the root's z. jaxhydro is not imported: the fixture is independent of
-the code it checks (tests/test_urdf.py).
+the code it checks (tests/test_arm_urdf.py).
 """
 
 from __future__ import annotations
