@@ -164,8 +164,9 @@ def check(plant, reference, t_final: float, *, context: str = "simulate") -> Non
 
 
 @eqx.filter_jit
-def _positions(reference, ts):
-    return jax.vmap(lambda t: reference(t)[0])(ts)
+def along(reference, ts):
+    """The reference at each time of ts: its four outputs (q and three derivatives), each (T, N)."""
+    return jax.vmap(reference)(ts)
 
 
 def check_limits(plant, reference, t_final: float) -> None:
@@ -187,7 +188,7 @@ def check_limits(plant, reference, t_final: float) -> None:
         return
     with jax.ensure_compile_time_eval():
         ts = jnp.linspace(0.0, float(t_final), 4 * N_TIMES)
-        q = np.asarray(_positions(reference, ts))
+        q = np.asarray(along(reference, ts)[0])
     lo, hi = np.asarray(limits, float).T
     for i, name in enumerate(arm.names):
         outside = (q[:, i] < lo[i]) | (q[:, i] > hi[i])

@@ -11,7 +11,21 @@ from __future__ import annotations
 
 import numpy as np
 
-from .urdf import clean
+
+def clean(a, tol: float = 1e-14) -> np.ndarray:
+    """a with the entries below tol x its largest set to exactly 0: the round-off of rotations
+    (cos(pi/2) = 6e-17) would otherwise hide the geometry's structural zeros from the fast
+    kernel, which folds exact zeros away (a change of the dynamics far below 1e-12)."""
+    a = np.array(a, dtype=float)
+    scale = np.abs(a).max(initial=0.0)
+    a[np.abs(a) < tol * scale] = 0.0
+    return a
+
+
+def cleaned(**geometry) -> dict:
+    """Each geometric array of an arm (joint origins, rotations, axes, centres of mass,
+    inertias, tool) passed through `clean`."""
+    return {name: clean(a) for name, a in geometry.items()}
 
 
 def _rot_x(a: float) -> np.ndarray:
@@ -84,11 +98,7 @@ def dh_fields(table, masses, coms=None, inertias=None, convention: str = "standa
         link_inertia = np.stack([turn[i] @ inertias[i] @ turn[i].T for i in range(n)])
         tool = end[-1]
     return dict(
-        joint_origin=clean(origin),
-        joint_rotation=clean(rotation),
+        **cleaned(joint_origin=origin, joint_rotation=rotation, link_com=link_com, link_inertia=link_inertia, tool=tool),
         joint_axis=np.tile([0.0, 0.0, 1.0], (n, 1)),
         link_mass=masses,
-        link_com=clean(link_com),
-        link_inertia=clean(link_inertia),
-        tool=clean(tool),
     )

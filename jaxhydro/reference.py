@@ -59,9 +59,14 @@ class AbstractReference(eqx.Module):
 
     @property
     def midpoint(self) -> Float[Array, " n"]:
-        """The default nominal configuration q_bar (docs/model.md 4): the middle of q(0) and
-        the last q (`end_time`)."""
-        return 0.5 * (self(0.0)[0] + self(self.end_time)[0])
+        """The default nominal configuration q_bar (docs/model.md 4): the middle of the first
+        q (`start_time`) and the last (`end_time`)."""
+        return 0.5 * (self(self.start_time)[0] + self(self.end_time)[0])
+
+    @property
+    def start_time(self):
+        """When the motion starts (s); 0 by default."""
+        return 0.0
 
     @property
     def end_time(self):

@@ -118,12 +118,6 @@ class Sizing:
         return "\n".join(lines)
 
 
-def _speeds(reference, ts):
-    import jax
-
-    return jax.vmap(lambda t: reference(t)[1])(ts)
-
-
 def size_for(arm, reference, payload: float = 0.0, margin: float = 0.6, t_final: float | None = None,
              u_max: float = 10.0, g: float = GRAVITY, shrink: bool = False, **symbols) -> Sizing:  # fmt: skip
     """Choose D_m (and, where the flow needs it, w) per joint for a motion; see the module.
@@ -150,7 +144,7 @@ def size_for(arm, reference, payload: float = 0.0, margin: float = 0.6, t_final:
     """
     import jax.numpy as jnp
 
-    from .capacity import capacity
+    from .capacity import along, capacity
     from .plant import Plant
 
     if not (isinstance(margin, (int, float)) and 0 < margin <= 1):
@@ -166,7 +160,7 @@ def size_for(arm, reference, payload: float = 0.0, margin: float = 0.6, t_final:
     dm = np.maximum(torque, 1e-12) / (margin * np.asarray(a.Ps))
     dm = dm if shrink else np.maximum(dm, np.asarray(a.Dm))
     # the flow D_m thm' at the motion's peak speed, against the valve's at margin x U_max
-    speed = np.abs(np.asarray(_speeds(reference, jnp.linspace(0.0, t_final, 401)))).max(axis=0)
+    speed = np.abs(np.asarray(along(reference, jnp.linspace(0.0, t_final, 401))[1])).max(axis=0)
     speed = speed / np.asarray(a.n_g)
     drop = np.sqrt(np.asarray(a.Ps) * (1 - margin) / np.asarray(a.rho))  # the pressure left to drive the flow
     w_needed = dm * speed / (np.asarray(a.Cd) * np.asarray(a.Kv) * margin * u_max * drop)

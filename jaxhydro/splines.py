@@ -94,6 +94,10 @@ class PiecewiseQuintic(AbstractReference):
         return jnp.stack([self.breaks[0], self.breaks[-1]])
 
     @property
+    def start_time(self):
+        return self.breaks[0]
+
+    @property
     def end_time(self):
         return self.breaks[-1]
 
@@ -150,11 +154,6 @@ class WaypointReference(PiecewiseQuintic):
         rest = [(1, np.zeros(q.shape[1])), (2, np.zeros(q.shape[1]))]
         spline = make_interp_spline(t, q, k=DEGREE, bc_type=(rest, rest))
         self.breaks, self.coefficients = _piecewise(spline)
-
-    @property
-    def midpoint(self):
-        """The middle of the first and last waypoint."""
-        return 0.5 * (self(self.breaks[0])[0] + self(self.breaks[-1])[0])
 
 
 class SampledReference(PiecewiseQuintic):

@@ -26,6 +26,8 @@ import pathlib
 
 import numpy as np
 
+from .kinematics import cleaned
+
 CHAIN_TYPES = ("revolute", "continuous")
 
 
@@ -152,16 +154,6 @@ def _limits(joint) -> tuple[float, float]:
     return (lo, hi)
 
 
-def clean(a, tol: float = 1e-14) -> np.ndarray:
-    """a with the entries below tol x its largest set to exactly 0: the round-off of rotations
-    (cos(pi/2) = 6e-17) would otherwise hide the geometry's structural zeros from the fast
-    kernel, which folds exact zeros away (a change of the dynamics far below 1e-12)."""
-    a = np.array(a, dtype=float)
-    scale = np.abs(a).max(initial=0.0)
-    a[np.abs(a) < tol * scale] = 0.0
-    return a
-
-
 def arm_fields(path_or_xml, base: str, tip: str) -> dict:
     """The keyword arguments of `jaxhydro.Arm` (less the payload) for the chain from `base`
     to `tip` of a URDF; see `jaxhydro.Arm.from_urdf`."""
@@ -196,13 +188,9 @@ def arm_fields(path_or_xml, base: str, tip: str) -> dict:
         for k in path[path.index(j) + 1 : stop]:
             to_next = to_next @ _origin(k)
     return dict(
-        joint_origin=clean(origin),
-        joint_rotation=clean(rotation),
-        joint_axis=clean(axis),
+        **cleaned(joint_origin=origin, joint_rotation=rotation, joint_axis=axis, link_com=com, link_inertia=inertia,
+                  tool=to_next[:3, 3]),
         link_mass=np.asarray(mass),
-        link_com=clean(com),
-        link_inertia=clean(inertia),
-        tool=clean(to_next[:3, 3]),
         joint_names=tuple(j.name for j in chain),
         joint_limits=tuple(_limits(j) for j in chain),
         link_names=tuple(j.child for j in chain),

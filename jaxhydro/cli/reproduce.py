@@ -37,7 +37,6 @@ def run(args) -> int:
     except ValueError as exc:
         print(f"jaxhydro reproduce: {exc}", file=sys.stderr)
         return 2
-    custom = any(getattr(args, f) is not None for f in ("robot", "actuators", "size_actuators", "trajectory"))
-    setup = dict(plant=plant, reference=reference) if custom else {}
+    setup = dict(plant=plant, reference=reference) if robot.chosen(args) else {}
     report = reproduce.run(args.out, gains=given, loop=loop, **setup)
     return 0 if all(report["checks"].values()) or not args.strict else 1

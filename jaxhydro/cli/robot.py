@@ -13,6 +13,14 @@ import pathlib
 
 import numpy as np
 
+PLANT_OPTIONS = ("robot", "actuators", "size_actuators")  # what makes the plant other than the default
+OPTIONS = (*PLANT_OPTIONS, "trajectory")
+
+
+def chosen(args, names=OPTIONS) -> bool:
+    """Whether any of the robot options `names` was given."""
+    return any(getattr(args, name) is not None for name in names)
+
 
 def add_robot(p) -> None:
     g = p.add_argument_group("your own robot", "an arm from a URDF, its actuators and its motion (docs/guides/"
@@ -135,7 +143,7 @@ def setup(args, payload: float = 0.0):
         reference = CycloidalReference(**PAPER_MOTION)
     else:
         reference = CycloidalReference.within_limits(arm, fraction=0.4, duration=3.0)
-    if not any(getattr(args, f) is not None for f in ("robot", "actuators", "size_actuators")):
+    if not chosen(args, PLANT_OPTIONS):
         return default_plant(), reference
     try:
         symbols = {} if args.actuators is None else read_symbols(args.actuators, arm.names)
